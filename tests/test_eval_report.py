@@ -143,3 +143,23 @@ def test_conditions_parse_and_errors():
         conditions.Condition(sensor="frost", prior="visual")
     with pytest.raises(ValueError, match="unknown condition"):
         conditions.parse("fog")
+
+
+def test_bar_chart_series_and_png(tmp_path):
+    import matplotlib.image
+
+    from eval import plots
+
+    evals = [_evaluation("b", "nominal", 0, 0.5, stages=2), _evaluation("b", "nominal", 1, 0.7,
+             stages=2)]
+    table = report.table1(evals, split="test")
+    groups, series, means, stds = plots.bar_series(table)
+    assert groups == [*report.METRIC_NAMES, "EPDMS"]
+    assert series == ["b S1", "b S2"]
+    assert means[0, -1] == pytest.approx(60.0)
+    assert math.isnan(means[1, -1])  # EPDMS only on the first stage row
+    assert means[1, 0] == pytest.approx(100 * (0.55 - 0.2))
+    assert stds[0, -1] == pytest.approx(100 * math.sqrt(0.02))
+    path = plots.bar_chart(table, tmp_path / "t1.png")
+    image = matplotlib.image.imread(path)
+    assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100

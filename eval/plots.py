@@ -1,0 +1,80 @@
+"""PNG figures for reports: grouped bar charts of result tables.
+
+BEV figures of single scenes come from `scenes.plot`; this module only draws tables.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: reports are written on machines without a display
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from eval.report import Stat, Table  # noqa: E402
+
+
+def bar_series(table: Table) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
+    """The numbers a bar chart of `table` draws.
+
+    Returns (groups, series, means [S, G], stds [S, G]) in percent: one group per numeric
+    column, one series per row (its label joins the row's text cells). Cells that are not
+    numbers or were not evaluated are NaN (no bar).
+    """
+    numeric = [
+        i
+        for i in range(len(table.header))
+        if any(isinstance(row[i], Stat) for row in table.rows)
+    ]
+    groups = [table.header[i] for i in numeric]
+    series: list[str] = []
+    last_label = ""
+    for row in table.rows:
+        texts = [c for i, c in enumerate(row) if i not in numeric and isinstance(c, str) and c]
+        label = " ".join(texts)
+        # Continuation rows (stage 2 of a planner) carry only the stage: prefix the planner.
+        if row[0] == "" and last_label:
+            label = f"{last_label} {label}".strip()
+        elif row[0] != "":
+            last_label = str(row[0])
+        series.append(label)
+    means = np.full((len(table.rows), len(numeric)), np.nan)
+    stds = np.zeros_like(means)
+    for r, row in enumerate(table.rows):
+        for g, i in enumerate(numeric):
+            cell = row[i]
+            if isinstance(cell, Stat) and cell.n > 0:
+                means[r, g] = 100.0 * cell.mean
+                stds[r, g] = 100.0 * cell.std
+    return groups, series, means, stds
+
+
+def bar_chart(table: Table, path: str | Path) -> Path:
+    """Grouped bar chart of `table` (percent, error bars = std over seeds) saved as PNG."""
+    groups, series, means, stds = bar_series(table)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    width = 0.8 / max(len(series), 1)
+    x = np.arange(len(groups))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(groups) * max(1, len(series)) * 0.5), 4))
+    for s, label in enumerate(series):
+        ax.bar(
+            x + (s - (len(series) - 1) / 2) * width,
+            np.nan_to_num(means[s]),
+            width,
+            yerr=stds[s],
+            label=label,
+            capsize=2,
+        )
+    ax.set_xticks(x, groups, rotation=20, ha="right")
+    ax.set_ylabel("percent")
+    ax.set_title(table.title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
