@@ -1,0 +1,567 @@
+"""The PriorEye memory augmentation module as pure JAX functions (MODULE.md).
+
+`init(key, config) -> (params, state)` and
+`apply(params, state, S, V, X, mask=None, *, train=False, rng=None) -> (S_out, state, aux)`.
+The computation is written for one sample and `vmap`-ed over the batch; BatchNorm
+statistics of the official phi are reduced over the named batch axis `BATCH_AXIS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prioreye_jax.config import Config
+
+Array = jax.Array
+Tree = dict[str, Any]
+
+BATCH_AXIS = "batch"  # vmap axis name over which BatchNorm statistics are reduced
+LAYER_NORM_EPS = 1e-5  # MODULE.md step 8 (torch default)
+BATCH_NORM_EPS = 1e-5  # MODULE.md step 1 (torch default)
+BATCH_NORM_MOMENTUM = 0.1  # MODULE.md step 1: running = 0.9 running + 0.1 batch
+COSINE_EPS = 1e-8  # MODULE.md step 7 (torch cosine_similarity default)
+GATE_BIAS_INIT = -2.0  # MODULE.md step 7: sigmoid(-2) ~ 0.12, gate starts near closed
+SINUSOID_BASE = 10000.0  # MODULE.md step 2
+
+NORMS = ("q_norm", "k_norm", "m_norm", "fusion_norm")
+AUX_KEYS = (
+    "attention_persistent",
+    "attention_context",
+    "gate_mean",
+    "memory_norm",
+    "valid_priors",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Module weights plus the static `Config` they were built for.
+
+    A pytree: `weights` (nested dict of float32 arrays) are its leaves, `config` is static
+    metadata, so `jax.jit(apply)` treats the configuration as a compile-time constant.
+    Layout of `weights` (JAX layouts: dense kernels are `[in, out]`):
+        persistent                 [K, D]           (if use_persistent)
+        phi.conv1.kernel/bias      [Dm, D] / [D]    (official, if phi is used)
+        phi.bn1.scale/bias         [D]
+        phi.conv3.kernel/bias      [3, D, D] / [D]  (tap, in, out; tap 0 reads slot n-1)
+        phi.bn3.scale/bias         [D]
+        phi.linear.kernel/bias     [Dm, D] / [D]    (paper variant)
+        attention.in_kernel/in_bias     [D, 3D] / [3D]  (columns: q, k, v)
+        attention.out_kernel/out_bias   [D, D] / [D]
+        gate.hidden.kernel/bias    [2D + n_cues, D/4] / [D/4]
+        gate.out.kernel/bias       [D/4, D] / [D]
+        q_norm, k_norm, m_norm, fusion_norm: scale/bias [D]   (official)
+    """
+
+    config: Config
+    weights: Tree
+
+    def __getitem__(self, name: str) -> Any:
+        return self.weights[name]
+
+
+jax.tree_util.register_dataclass(Params, data_fields=["weights"], meta_fields=["config"])
+
+
+# ----------------------------------------------------------------------------- init
+
+
+def _uniform(key: Array, shape: tuple[int, ...], fan_in: int) -> Array:
+    """torch's default Linear/Conv init: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    bound = 1.0 / math.sqrt(fan_in)
+    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+
+
+def _dense(key: Array, fan_in: int, fan_out: int, *, taps: int = 1) -> Tree:
+    """torch Linear / Conv1d default init; kernel `[in, out]` or `[taps, in, out]`."""
+    kernel_key, bias_key = jax.random.split(key)
+    shape = (fan_in, fan_out) if taps == 1 else (taps, fan_in, fan_out)
+    return {
+        "kernel": _uniform(kernel_key, shape, fan_in * taps),
+        "bias": _uniform(bias_key, (fan_out,), fan_in * taps),
+    }
+
+
+def _affine(dim: int) -> Tree:
+    return {"scale": jnp.ones((dim,), jnp.float32), "bias": jnp.zeros((dim,), jnp.float32)}
+
+
+def _init_phi(key: Array, config: Config) -> Tree:
+    if config.variant == "paper":
+        return {"linear": _dense(key, config.prior_dim, config.dim)}
+    key1, key3 = jax.random.split(key)
+    return {
+        "conv1": _dense(key1, config.prior_dim, config.dim),
+        "bn1": _affine(config.dim),
+        "conv3": _dense(key3, config.dim, config.dim, taps=3),
+        "bn3": _affine(config.dim),
+    }
+
+
+def _init_attention(key: Array, config: Config) -> Tree:
+    dim = config.dim
+    in_key, out_key = jax.random.split(key)
+    # torch MultiheadAttention: xavier_uniform on the packed [3D, D] weight, zero biases.
+    bound = math.sqrt(6.0 / (3 * dim + dim))
+    return {
+        "in_kernel": jax.random.uniform(in_key, (dim, 3 * dim), jnp.float32, -bound, bound),
+        "in_bias": jnp.zeros((3 * dim,), jnp.float32),
+        "out_kernel": _uniform(out_key, (dim, dim), dim),
+        "out_bias": jnp.zeros((dim,), jnp.float32),
+    }
+
+
+def _init_gate(key: Array, config: Config) -> Tree:
+    hidden_key, out_key = jax.random.split(key)
+    out = _dense(out_key, config.gate_hidden, config.dim)
+    out["bias"] = jnp.full((config.dim,), GATE_BIAS_INIT, jnp.float32)
+    return {"hidden": _dense(hidden_key, config.gate_inputs, config.gate_hidden), "out": out}
+
+
+def _init_persistent(key: Array, config: Config) -> Array:
+    return jax.random.normal(key, (config.num_persistent, config.dim), jnp.float32)
+
+
+def weight_initializers(config: Config) -> dict[str, Any]:
+    """Top-level weight groups and their `key -> subtree` initialisers, in a fixed order.
+
+    Shared by `init` and the Flax wrapper so both build the same tree.
+    """
+    groups: dict[str, Any] = {}
+    if config.use_persistent:
+        groups["persistent"] = lambda key: _init_persistent(key, config)
+    if config.has_phi:
+        groups["phi"] = lambda key: _init_phi(key, config)
+    groups["attention"] = lambda key: _init_attention(key, config)
+    groups["gate"] = lambda key: _init_gate(key, config)
+    if config.variant == "official":
+        for name in NORMS:
+            groups[name] = lambda key, dim=config.dim: _affine(dim)
+    return groups
+
+
+def initial_state(config: Config) -> Tree:
+    """BatchNorm running statistics: `{"phi": {"bn1"|"bn3": {mean, var, count}}}` or `{}`."""
+    if not (config.has_phi and config.variant == "official"):
+        return {}
+
+    def stats() -> Tree:
+        return {
+            "mean": jnp.zeros((config.dim,), jnp.float32),
+            "var": jnp.ones((config.dim,), jnp.float32),
+            "count": jnp.zeros((), jnp.int32),  # torch num_batches_tracked
+        }
+
+    return {"phi": {"bn1": stats(), "bn3": stats()}}
+
+
+def init(key: Array, config: Config) -> tuple[Params, Tree]:
+    """Initialise weights as the authors' PyTorch module does (torch default inits,
+    persistent tokens N(0, 1), gate output bias -2).
+
+    Args:
+        key: a `jax.random` key.
+        config: the module configuration.
+    Returns:
+        (params, state): `Params` (weights + config) and the BatchNorm running statistics.
+    """
+    if not isinstance(config, Config):
+        raise ValueError(f"init expects a prioreye_jax.Config, got {type(config).__name__}")
+    groups = weight_initializers(config)
+    keys = jax.random.split(key, len(groups))
+    weights = {name: make(k) for (name, make), k in zip(groups.items(), keys, strict=True)}
+    return Params(config, weights), initial_state(config)
+
+
+def param_count(params: Params) -> int:
+    """Number of trainable scalars (BatchNorm running statistics excluded)."""
+    return sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(params))
+
+
+# ----------------------------------------------------------------------------- pieces
+
+
+def sinusoid_2d(anchors: Array, dim: int) -> Array:
+    """psi: 2D sinusoidal embedding of raw metres (MODULE.md step 2).
+
+    Args:
+        anchors: `[N, 2]` ego-frame (x forward, y left), metres.
+        dim: output width D (divisible by 4).
+    Returns:
+        `[N, D]`: `[pe(x); pe(y)]`, each interleaving sin and cos over D/4 frequencies.
+    """
+    half = dim // 2
+    # Frequencies as a float32 constant, the way the release computes them.
+    rate = np.float32(-math.log(SINUSOID_BASE) / half)
+    freq = np.exp(np.arange(0, half, 2, dtype=np.float32) * rate)  # [D/4]
+    angles = anchors[:, :, None] * jnp.asarray(freq)  # [N, 2, D/4]
+    pe = jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1)  # [N, 2, D/4, 2]
+    return pe.reshape(anchors.shape[0], dim)
+
+
+def _layer_norm(x: Array, p: Tree) -> Array:
+    """LayerNorm over the last axis, eps 1e-5, biased variance (torch semantics)."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    centred = x - mean
+    var = jnp.mean(centred * centred, axis=-1, keepdims=True)
+    return centred * jax.lax.rsqrt(var + LAYER_NORM_EPS) * p["scale"] + p["bias"]
+
+
+def _batch_norm(
+    x: Array, p: Tree, stats: Tree, *, train: bool, axis_name: str | None
+) -> tuple[Array, Tree]:
+    """BatchNorm1d over slots (and the named batch axis), torch semantics.
+
+    Args:
+        x: `[N, D]` one sample's activations.
+        p: scale/bias `[D]`; stats: running mean/var `[D]`, count `[]`.
+    Returns:
+        (normalised `[N, D]`, updated stats; unchanged in eval mode).
+    """
+    if not train:
+        inv = jax.lax.rsqrt(stats["var"] + BATCH_NORM_EPS)
+        return (x - stats["mean"]) * inv * p["scale"] + p["bias"], stats
+    samples = x.shape[0]
+    mean = jnp.mean(x, axis=0)
+    if axis_name is not None:
+        mean = jax.lax.pmean(mean, axis_name)
+        samples *= jax.lax.psum(1, axis_name)
+    centred = x - mean
+    var = jnp.mean(centred * centred, axis=0)
+    if axis_name is not None:
+        var = jax.lax.pmean(var, axis_name)
+    unbiased = var * (samples / (samples - 1))
+    new_stats = {
+        "mean": (1.0 - BATCH_NORM_MOMENTUM) * stats["mean"] + BATCH_NORM_MOMENTUM * mean,
+        "var": (1.0 - BATCH_NORM_MOMENTUM) * stats["var"] + BATCH_NORM_MOMENTUM * unbiased,
+        "count": stats["count"] + 1,
+    }
+    return centred * jax.lax.rsqrt(var + BATCH_NORM_EPS) * p["scale"] + p["bias"], new_stats
+
+
+def _phi(
+    priors: Array,
+    weights: Tree,
+    state: Tree,
+    config: Config,
+    *,
+    train: bool,
+    axis_name: str | None,
+) -> tuple[Array, Tree]:
+    """phi(V): `[N, Dm] -> [N, D]` (official: Conv1d k1, BN, ReLU, Conv1d k3, BN, ReLU)."""
+    if config.variant == "paper":
+        return priors @ weights["linear"]["kernel"] + weights["linear"]["bias"], state
+    stats = state["phi"]
+    h = priors @ weights["conv1"]["kernel"] + weights["conv1"]["bias"]
+    h, bn1 = _batch_norm(h, weights["bn1"], stats["bn1"], train=train, axis_name=axis_name)
+    h = jax.nn.relu(h)
+    # Kernel-3 cross-correlation with zero padding as one matmul: [h[n-1]; h[n]; h[n+1]].
+    padded = jnp.pad(h, ((1, 1), (0, 0)))
+    slots = h.shape[0]
+    taps = jnp.concatenate([padded[:slots], h, padded[2:]], axis=-1)  # [N, 3D]
+    kernel = weights["conv3"]["kernel"].reshape(3 * config.dim, config.dim)
+    h = taps @ kernel + weights["conv3"]["bias"]
+    h, bn3 = _batch_norm(h, weights["bn3"], stats["bn3"], train=train, axis_name=axis_name)
+    return jax.nn.relu(h), {"phi": {"bn1": bn1, "bn3": bn3}}
+
+
+def valid_priors(priors: Array, anchors: Array, mask: Array | None, config: Config) -> Array:
+    """Which context slots are valid (MODULE.md step 5, plus finiteness).
+
+    Args:
+        priors: `[N, Dm]`; anchors: `[N, 2]` metres; mask: `[N]` bool or None.
+    Returns:
+        `[N]` bool: caller mask AND embedding not all zeros AND ||x|| <= max_prior_distance
+        AND every value of the slot finite.
+    """
+    finite = jnp.all(jnp.isfinite(priors), axis=-1) & jnp.all(jnp.isfinite(anchors), axis=-1)
+    nonzero = jnp.sum(jnp.abs(priors), axis=-1) != 0
+    near = jnp.sum(anchors * anchors, axis=-1) <= config.max_prior_distance**2
+    valid = finite & nonzero & near
+    return valid if mask is None else valid & mask
+
+
+def _safe_norm(x: Array) -> Array:
+    """||x||_2 over the last axis, keepdims; zero gradient (not NaN) at x = 0."""
+    squared = jnp.sum(x * x, axis=-1, keepdims=True)
+    positive = squared > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
+
+
+def _attention(
+    queries: Array,
+    memory: Array,
+    valid: Array,
+    weights: Tree,
+    config: Config,
+    *,
+    train: bool,
+    rng: Array | None,
+) -> tuple[Array, Array]:
+    """torch `nn.MultiheadAttention(q, M, M)` with key padding and attention dropout.
+
+    Args:
+        queries: `[Q, D]`; memory: `[T, D]` (T = K + N); valid: `[T]` bool.
+    Returns:
+        (attended `[Q, D]`, exactly zero for a query with no valid key;
+         head-averaged attention weights before dropout `[Q, T]`).
+    """
+    dim, heads, head_dim = config.dim, config.num_heads, config.head_dim
+    w_in, b_in = weights["in_kernel"], weights["in_bias"]
+    q = (queries @ w_in[:, :dim] + b_in[:dim]) * (1.0 / math.sqrt(head_dim))
+    kv = memory @ w_in[:, dim:] + b_in[dim:]  # [T, 2D]
+    q = q.reshape(q.shape[0], heads, head_dim)
+    k = kv[:, :dim].reshape(kv.shape[0], heads, head_dim)
+    v = kv[:, dim:].reshape(kv.shape[0], heads, head_dim)
+    scores = jnp.einsum("qhc,thc->hqt", q, k)
+    scores = jnp.where(valid, scores, -jnp.inf)
+    # Softmax that gives all-zero weights (not NaN) when every key is invalid.
+    top = jax.lax.stop_gradient(jnp.max(scores, axis=-1, keepdims=True))
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    expd = jnp.exp(scores - top)
+    total = jnp.sum(expd, axis=-1, keepdims=True)
+    probs = expd / jnp.where(total > 0, total, 1.0)  # [H, Q, T]
+    mixed = probs
+    if train and config.attention_dropout > 0:
+        keep_rate = 1.0 - config.attention_dropout
+        keep = jax.random.bernoulli(rng, keep_rate, probs.shape)
+        mixed = jnp.where(keep, probs * (1.0 / keep_rate), 0.0)
+    out = jnp.einsum("hqt,thc->qhc", mixed, v).reshape(queries.shape[0], dim)
+    out = out @ weights["out_kernel"] + weights["out_bias"]
+    if not config.use_persistent:
+        out = jnp.where(jnp.any(valid), out, 0.0)
+    return out, jnp.mean(probs, axis=0)
+
+
+def _gate(state_tokens: Array, attended: Array, weights: Tree, config: Config) -> Array:
+    """G = sigmoid(W2 gelu(W1 [s; m; d; c] + b1) + b2), `[Q, D]` (MODULE.md step 7)."""
+    features = [state_tokens, attended]
+    if config.gate_distance:
+        features.append(_safe_norm(state_tokens - attended) * (1.0 / math.sqrt(config.dim)))
+    if config.gate_cosine:
+        dot = jnp.sum(state_tokens * attended, axis=-1, keepdims=True)
+        s_norm = jnp.maximum(_safe_norm(state_tokens), COSINE_EPS)
+        m_norm = jnp.maximum(_safe_norm(attended), COSINE_EPS)
+        features.append(dot / (s_norm * m_norm))
+    h = jnp.concatenate(features, axis=-1) @ weights["hidden"]["kernel"] + weights["hidden"]["bias"]
+    h = jax.nn.gelu(h, approximate=False)
+    return jax.nn.sigmoid(h @ weights["out"]["kernel"] + weights["out"]["bias"])
+
+
+def _forward_one(
+    weights: Tree,
+    state: Tree,
+    tokens: Array,
+    priors: Array,
+    anchors: Array,
+    mask: Array | None,
+    rng: Array | None,
+    *,
+    config: Config,
+    train: bool,
+    axis_name: str | None,
+) -> tuple[Array, Tree, dict[str, Array]]:
+    """One sample: S `[Q, D]`, V `[N, Dm]`, X `[N, 2]`, mask `[N]` -> S' `[Q, D]`."""
+    official = config.variant == "official"
+    valid = valid_priors(priors, anchors, mask, config)
+    finite = jnp.all(jnp.isfinite(priors), axis=-1) & jnp.all(jnp.isfinite(anchors), axis=-1)
+    keep = valid if config.zero_invalid_priors else finite
+    priors = jnp.where(keep[:, None], priors, 0.0)
+    anchors = jnp.where(keep[:, None], anchors, 0.0)
+
+    memory_parts, memory_valid = [], []
+    if config.use_persistent:
+        memory_parts.append(weights["persistent"])
+        memory_valid.append(jnp.ones((config.num_persistent,), bool))
+    new_state = state
+    if config.use_context:
+        context = jnp.zeros((priors.shape[0], config.dim), jnp.float32)
+        if config.use_visual:
+            visual, new_state = _phi(
+                priors, weights["phi"], state, config, train=train, axis_name=axis_name
+            )
+            context = context + visual
+        if config.use_spatial:
+            context = context + sinusoid_2d(anchors, config.dim)
+        memory_parts.append(context)
+        memory_valid.append(valid)
+    memory = jnp.concatenate(memory_parts, axis=0)
+    memory_valid = jnp.concatenate(memory_valid, axis=0)
+
+    queries = _layer_norm(tokens, weights["q_norm"]) if official else tokens
+    if official:
+        memory = _layer_norm(memory, weights["k_norm"])
+    attended, probs = _attention(
+        queries, memory, memory_valid, weights["attention"], config, train=train, rng=rng
+    )
+    if official:
+        attended = _layer_norm(attended, weights["m_norm"])
+    gate = _gate(queries, attended, weights["gate"], config)
+    contribution = gate * attended
+    out = tokens + contribution
+    if official:
+        out = _layer_norm(out, weights["fusion_norm"])
+
+    slots = config.memory_slots
+    aux = {
+        "attention_persistent": jnp.mean(jnp.sum(probs[:, :slots], axis=-1)),
+        "attention_context": jnp.mean(jnp.sum(probs[:, slots:], axis=-1)),
+        "gate_mean": jnp.mean(gate),
+        "memory_norm": jnp.mean(_safe_norm(contribution)),
+        "valid_priors": jnp.sum(valid.astype(jnp.int32)),
+    }
+    return out, new_state, aux
+
+
+# ----------------------------------------------------------------------------- apply
+
+
+def _check_inputs(
+    config: Config, tokens: Array, priors: Array, anchors: Array, mask: Array | None
+) -> bool:
+    """Raise a ValueError naming the shapes if inputs do not fit; return `batched`."""
+    shapes = f"S {tuple(tokens.shape)}, V {tuple(priors.shape)}, X {tuple(anchors.shape)}" + (
+        "" if mask is None else f", mask {tuple(mask.shape)}"
+    )
+    if tokens.ndim not in (2, 3):
+        raise ValueError(f"S must be [Q, D] or [B, Q, D]; got {shapes}")
+    batched = tokens.ndim == 3
+    lead = tokens.shape[:1] if batched else ()
+    expected = {
+        "S": lead + (tokens.shape[-2], config.dim),
+        "V": lead + (priors.shape[-2] if priors.ndim >= 2 else -1, config.prior_dim),
+        "X": lead + (priors.shape[-2] if priors.ndim >= 2 else -1, 2),
+    }
+    actual = {"S": tuple(tokens.shape), "V": tuple(priors.shape), "X": tuple(anchors.shape)}
+    if mask is not None:
+        expected["mask"] = expected["X"][:-1]
+        actual["mask"] = tuple(mask.shape)
+    for name, shape in expected.items():
+        if actual[name] != shape:
+            raise ValueError(
+                f"{name} has shape {actual[name]}, expected {shape} for config dim={config.dim}, "
+                f"prior_dim={config.prior_dim} ({'batched' if batched else 'one sample'}); "
+                f"got {shapes}"
+            )
+    if tokens.shape[-2] < 1:
+        raise ValueError(f"S has no state tokens (Q = 0); got {shapes}")
+    for name, value in (("S", tokens), ("V", priors), ("X", anchors)):
+        if not jnp.issubdtype(value.dtype, jnp.floating):
+            raise ValueError(f"{name} must be floating point, got dtype {value.dtype}")
+    if mask is not None and mask.dtype != jnp.bool_:
+        raise ValueError(f"mask must be bool (True = valid prior), got dtype {mask.dtype}")
+    return batched
+
+
+def apply(
+    params: Params,
+    state: Tree,
+    S: Array,
+    V: Array,
+    X: Array,
+    mask: Array | None = None,
+    *,
+    train: bool = False,
+    rng: Array | None = None,
+) -> tuple[Array, Tree, dict[str, Array]]:
+    """Run the memory augmentation module.
+
+    Args:
+        params: from `init` or `convert.from_torch_state_dict` (carries the Config).
+        state: BatchNorm running statistics (from `init`; `{}` when phi has no BatchNorm).
+        S: state tokens `[Q, D]` or `[B, Q, D]`.
+        V: visual priors `[N, Dm]` / `[B, N, Dm]`; an all-zero row is padding.
+        X: prior anchors `[N, 2]` / `[B, N, 2]`, ego frame (x forward, y left), metres.
+        mask: `[N]` / `[B, N]` bool, True = valid; AND-ed with the built-in validity
+            (non-zero embedding, ||x|| <= max_prior_distance, all values finite). Slots
+            holding NaN or Inf are treated as invalid; outputs stay finite.
+        train: BatchNorm batch statistics (over batch and N) and attention dropout.
+        rng: `jax.random` key for attention dropout; required when train=True and
+            attention_dropout > 0.
+    Returns:
+        S_out: `[Q, D]` / `[B, Q, D]`, same dtype as S.
+        state: updated running statistics in train mode, the input state in eval mode.
+        aux: per sample (shape `[]` or `[B]`):
+            attention_persistent: attention mass on P (head-averaged, summed over the K
+                persistent slots, mean over queries; before dropout).
+            attention_context: attention mass on valid context slots (the rest).
+            gate_mean: mean of G over queries and channels.
+            memory_norm: ||G * m||_2 per query, mean over queries.
+            valid_priors: number of valid prior slots (int32).
+    """
+    if not isinstance(params, Params):
+        raise ValueError(
+            f"params must be prioreye_jax Params (from init or the converter), got "
+            f"{type(params).__name__}"
+        )
+    config = params.config
+    S, V, X = jnp.asarray(S), jnp.asarray(V), jnp.asarray(X)
+    mask = None if mask is None else jnp.asarray(mask)
+    batched = _check_inputs(config, S, V, X, mask)
+    needs_rng = train and config.attention_dropout > 0
+    if needs_rng and rng is None:
+        raise ValueError(
+            f"train=True with attention_dropout={config.attention_dropout} needs rng "
+            "(a jax.random key)"
+        )
+    values_per_channel = (S.shape[0] if batched else 1) * V.shape[-2]
+    if train and "phi" in state and values_per_channel < 2:
+        raise ValueError(
+            "BatchNorm in train mode needs more than one value per channel: got batch "
+            f"{S.shape[0] if batched else 1} x N {V.shape[-2]} prior slots"
+        )
+    expected_state = jax.tree_util.tree_structure(initial_state(config))
+    if jax.tree_util.tree_structure(state) != expected_state:
+        raise ValueError(
+            f"state does not fit this config ({config.variant} variant, phi "
+            f"{'with' if 'phi' in initial_state(config) else 'without'} BatchNorm): expected "
+            f"{expected_state}, got {jax.tree_util.tree_structure(state)}; pass the state "
+            "returned by init or the converter"
+        )
+    dtype = S.dtype
+    S, V, X = S.astype(jnp.float32), V.astype(jnp.float32), X.astype(jnp.float32)
+    weights = params.weights
+    if not batched:
+        out, state, aux = _forward_one(
+            weights,
+            state,
+            S,
+            V,
+            X,
+            mask,
+            rng if needs_rng else None,
+            config=config,
+            train=train,
+            axis_name=None,
+        )
+        return out.astype(dtype), state, aux
+
+    keys = jax.random.split(rng, S.shape[0]) if needs_rng else None
+
+    def one(tokens, priors, anchors, sample_mask, key):
+        return _forward_one(
+            weights,
+            state,
+            tokens,
+            priors,
+            anchors,
+            sample_mask,
+            key,
+            config=config,
+            train=train,
+            axis_name=BATCH_AXIS,
+        )
+
+    out, state, aux = jax.vmap(
+        one,
+        in_axes=(0, 0, 0, None if mask is None else 0, None if keys is None else 0),
+        out_axes=(0, None, 0),
+        axis_name=BATCH_AXIS,
+    )(S, V, X, mask, keys)
+    return out.astype(dtype), state, aux
