@@ -16,9 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from eval.conditions import NOMINAL, PRIOR_CORRUPTIONS, SENSOR_CORRUPTIONS, Condition
-
-# NAVSIM v2 sub-metrics in the order of the paper's Table 1 (EPDMS.md, section 2).
-METRIC_NAMES: tuple[str, ...] = ("NC", "DAC", "DDC", "TLC", "EP", "TTC", "LK", "HC", "EC")
+from eval.scoring import METRIC_NAMES
 
 PDM_CLOSED = "PDM-Closed"
 HUMAN_LOG = "Human log"
@@ -30,7 +28,8 @@ class StageSummary:
     """Means over the valid tokens of one stage of one evaluation.
 
     stage: "S1", "S2" (two-stage splits) or "S1" alone for one-stage splits.
-    metrics: sub-metric name -> mean of the human-filtered value, in [0, 1].
+    metrics: sub-metric name (`eval.scoring.METRIC_NAMES`) -> mean of the human-filtered
+      value over the tokens where it is defined, in [0, 1].
     score: mean token score of the stage, in [0, 1].
     """
 
@@ -192,7 +191,7 @@ def table1(
 ) -> Table:
     """Paper Table 1 (two-stage) / Table 2 (one-stage): per sub-metric means per stage and
     the EPDMS, one block per planner, reference rows (PDM-Closed, human log) last."""
-    header = ("Method", "Stg.", *METRIC_NAMES, "EPDMS")
+    header = ("Method", "Stg.", *(m.upper() for m in METRIC_NAMES), "EPDMS")
     rows: list[tuple[Cell, ...]] = []
     for planner in planners_in(evaluations, split):
         chosen = select(evaluations, planner=planner, split=split, condition=condition)

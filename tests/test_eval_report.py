@@ -154,7 +154,7 @@ def test_bar_chart_series_and_png(tmp_path):
              stages=2)]
     table = report.table1(evals, split="test")
     groups, series, means, stds = plots.bar_series(table)
-    assert groups == [*report.METRIC_NAMES, "EPDMS"]
+    assert groups == [*(m.upper() for m in report.METRIC_NAMES), "EPDMS"]
     assert series == ["b S1", "b S2"]
     assert means[0, -1] == pytest.approx(60.0)
     assert math.isnan(means[1, -1])  # EPDMS only on the first stage row
