@@ -1,0 +1,624 @@
+"""Splits on disk: generation (seeded, resumable) and memory-mapped reading.
+
+Layout of a split directory (T tokens, F agent/light frames at 2 Hz, A agent slots,
+H ego states at 0.1 s, K light links of the map, Ti observation size):
+
+  manifest.json           format version, split, seed, network, counts, sizes, config,
+                          sha256 / shape / dtype of every file; written last
+  network.net.xml         copy of the SUMO network (the split is self-contained)
+  observation.npy         uint8   [T, Ti, Ti, 3]  nominal onboard raster (no corruption)
+  ego_pose.npy            float64 [T, 3]      map-frame rear-axle x, y (m), yaw (rad), t = 0
+  ego_status.npy          float32 [T, 8]      ego-frame vx, vy, ax, ay, command one-hot
+  command.npy             int8    [T]         0 left, 1 forward, 2 right, 3 unknown
+  future.npy              float32 [T, 8, 3]   logged poses 0.5..4.0 s, t = 0 rear-axle frame
+  prev_index.npy          int64   [T]         token 0.5 s earlier in this split, -1 if none
+  stage.npy               int8    [T]         1 original, 2 perturbed start (two-stage)
+  group.npy               int64   [T]         stage-2: index of its stage-1 token; else -1
+  is_prev.npy             bool    [T]         kept only as another token's 0.5 s predecessor
+  perturbation.npy        float32 [T, 3]      stage-2 start offset: lateral m, heading rad,
+                                              relative speed
+  time_s.npy              float64 [T]         simulation time of t = 0
+  ego_id.npy              int64   [T]         ego vehicle (column of the traffic log)
+  ego_states.npy          float64 [T, H, 8]   x, y, yaw, vx, vy, ax, ay, yaw_rate (map frame
+                                              poses, ego-frame rates), t = -1.5..horizon
+  agent_ids.npy           int64   [T, A]      -1 = empty slot
+  agent_boxes.npy         float32 [T, F, A, 5] centre x, y, yaw, length, width (map frame)
+  agent_velocity.npy      float32 [T, F, A, 2] map-frame vx, vy
+  agent_valid.npy         bool    [T, F, A]
+  light_state.npy         uint8   [T, F, K]   SUMO link state chars, RoadMap.light_links order
+  route_lane_offsets.npy  int64   [T + 1]     CSR into route_lanes.npy (lane indices)
+  route_lanes.npy         int64   [sum]
+  route_roadblock_offsets.npy, route_roadblocks.npy   the same for roadblock indices
+Times of the ego_states rows and agent frames are in the manifest (`sizes`).
+
+Two-stage splits (navhard-like): each entry is a stage-1 token t0 (is_prev False), its
+predecessor t0 - 0.5 s (is_prev True), and `stage2_per_group` stage-2 tokens at t0 + 4 s
+(group = t0's index) each with its own predecessor at t0 + 3.5 s (is_prev True, same
+perturbation). Scored entries: stage == 1 and not is_prev. In one-stage splits every token
+is scored; tokens come in runs of consecutive 2 Hz frames of one ego (the first of a run has
+prev_index -1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+from collections.abc import Iterator
+
+import numpy as np
+
+from scenes.observation import ObservationConfig, pixel_grid, render_observation
+from scenes.roadmap import RoadMap
+from scenes.tokens import (
+    AGENT_BOX_FIELDS,
+    EGO_STATE_FIELDS,
+    FRAME_INTERVAL_S,
+    Token,
+    TokenConfig,
+    driven_lanes,
+    ego_state_series,
+    make_token,
+    token_window_valid,
+)
+from scenes.traffic import TrafficConfig, TrafficLog, simulate
+from scenes.world import world_raster
+
+FORMAT = "prioreye-scenes-split"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+NETWORK_FILE = "network.net.xml"
+_CHUNK = 128
+# Per-token arrays: name -> dtype (shapes follow from the configs).
+_TOKEN_ARRAYS = {
+    "observation": np.uint8,
+    "ego_pose": np.float64,
+    "ego_status": np.float32,
+    "command": np.int8,
+    "future": np.float32,
+    "prev_index": np.int64,
+    "stage": np.int8,
+    "group": np.int64,
+    "is_prev": np.bool_,
+    "perturbation": np.float32,
+    "time_s": np.float64,
+    "ego_id": np.int64,
+    "ego_states": np.float64,
+    "agent_ids": np.int64,
+    "agent_boxes": np.float32,
+    "agent_velocity": np.float32,
+    "agent_valid": np.bool_,
+    "light_state": np.uint8,
+}
+_RAGGED = ("route_lanes", "route_roadblocks")
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitConfig:
+    """What one split holds.
+
+    tokens: one-stage: number of tokens; two-stage: number of entries (stage-1 tokens).
+    window_s: (start, end) simulation times allowed for t = 0 of stage-1 tokens; the first
+      seconds are warm-up while the network fills. The simulation runs to end + horizon.
+    run_frames: one-stage tokens come in runs of this many consecutive 2 Hz frames.
+    stage2_per_group, lateral_m, heading_rad, speed_rel: two-stage perturbations, drawn
+      uniformly in +-range (NAVSIM navhard perturbs the ego start likewise).
+    """
+
+    split: str = "train"
+    seed: int = 0
+    tokens: int = 100
+    two_stage: bool = False
+    window_s: tuple[float, float] = (20.0, 140.0)
+    insert_rate_per_s: float = 1.5
+    run_frames: int = 8
+    stage2_per_group: int = 4
+    lateral_m: float = 1.0
+    heading_rad: float = 0.15
+    speed_rel: float = 0.2
+    max_agents: int = 32
+    agent_radius_m: float = 60.0
+    observation: ObservationConfig = dataclasses.field(default_factory=ObservationConfig)
+
+    def __post_init__(self) -> None:
+        if not self.split or any(c in self.split for c in "/\\"):
+            raise ValueError(f"split name {self.split!r} must be a plain non-empty name")
+        if self.tokens < 1:
+            raise ValueError(f"a split needs tokens >= 1, got {self.tokens}")
+        start, end = self.window_s
+        if not 1.5 <= start < end:
+            raise ValueError(f"window_s={self.window_s} must satisfy 1.5 <= start < end (s)")
+        if self.run_frames < 1 or self.stage2_per_group < 1:
+            raise ValueError("run_frames and stage2_per_group must be >= 1")
+
+    @property
+    def token_config(self) -> TokenConfig:
+        """Two-stage tokens keep 8 s of future (their stage-2 scenes start at 4 s)."""
+        return TokenConfig(
+            horizon_s=8.0 if self.two_stage else 4.0,
+            agent_radius_m=self.agent_radius_m,
+            max_agents=self.max_agents,
+        )
+
+    @property
+    def traffic_config(self) -> TrafficConfig:
+        extra = 4.0 + self.token_config.horizon_s if self.two_stage else self.token_config.horizon_s
+        return TrafficConfig(
+            duration_s=self.window_s[1] + extra + 1.0,
+            insert_rate_per_s=self.insert_rate_per_s,
+            seed=self.seed,
+        )
+
+    def to_json(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["window_s"] = list(self.window_s)
+        return out
+
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Spec:
+    vehicle: int
+    t0: float
+    prev: int  # index of the 0.5 s predecessor within the split, -1 if none
+    stage: int
+    group: int
+    is_prev: bool
+    perturbation: tuple[float, float, float]
+
+
+def _frames(log: TrafficLog, config: SplitConfig, horizon_s: float) -> dict[int, np.ndarray]:
+    """Per vehicle, the t0 (on the 2 Hz grid inside the window) with a full token window."""
+    token = dataclasses.replace(config.token_config, horizon_s=horizon_s)
+    grid = np.round(np.arange(config.window_s[0], config.window_s[1] + 1e-9, FRAME_INTERVAL_S), 6)
+    out = {}
+    for vehicle in range(len(log.vehicle_ids)):
+        ok = [t for t in grid if token_window_valid(log, vehicle, float(t), token)]
+        if ok:
+            out[vehicle] = np.asarray(ok)
+    return out
+
+
+def select_tokens(log: TrafficLog, config: SplitConfig) -> list[_Spec]:
+    """The split's tokens, drawn from the log with `config.seed` (deterministic)."""
+    rng = np.random.default_rng([config.seed, 7])
+    specs: list[_Spec] = []
+    if not config.two_stage:
+        runs = []
+        for vehicle, times in _frames(log, config, 4.0).items():
+            breaks = np.flatnonzero(np.diff(times) > FRAME_INTERVAL_S + 1e-6) + 1
+            for piece in np.split(times, breaks):
+                for start in range(0, len(piece), config.run_frames):
+                    runs.append((vehicle, piece[start : start + config.run_frames]))
+        for r in rng.permutation(len(runs)):
+            vehicle, times = runs[r]
+            for k, t0 in enumerate(times):
+                if len(specs) == config.tokens:
+                    return specs
+                prev = len(specs) - 1 if k > 0 else -1
+                specs.append(_Spec(vehicle, float(t0), prev, 1, -1, False, (0.0, 0.0, 0.0)))
+        return specs
+    # Two-stage: t0 needs t0 - 0.5 and a 4 s + 8 s future (stage-2 tokens keep 8 s too).
+    horizon = config.token_config.horizon_s
+    candidates = []
+    for vehicle, times in _frames(log, config, 4.0 + horizon).items():
+        have = set(np.round(times, 6).tolist())
+        candidates.extend((vehicle, t) for t in times if round(t - FRAME_INTERVAL_S, 6) in have)
+    if not candidates:
+        return []
+    chosen = rng.permutation(len(candidates))[: config.tokens]
+    for c in chosen:
+        vehicle, t0 = candidates[c]
+        t0 = float(t0)
+        specs.append(_Spec(vehicle, t0 - FRAME_INTERVAL_S, -1, 1, -1, True, (0.0, 0.0, 0.0)))
+        entry = len(specs)
+        specs.append(_Spec(vehicle, t0, entry - 1, 1, -1, False, (0.0, 0.0, 0.0)))
+        for _ in range(config.stage2_per_group):
+            p = (
+                float(rng.uniform(-config.lateral_m, config.lateral_m)),
+                float(rng.uniform(-config.heading_rad, config.heading_rad)),
+                float(rng.uniform(-config.speed_rel, config.speed_rel)),
+            )
+            specs.append(_Spec(vehicle, t0 + 3.5, -1, 2, entry, True, p))
+            specs.append(_Spec(vehicle, t0 + 4.0, len(specs) - 1, 2, entry, False, p))
+    return specs
+
+
+def _sha256(path: pathlib.Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _token_row(token: Token, spec: _Spec, observation: np.ndarray) -> dict[str, np.ndarray]:
+    return {
+        "observation": observation,
+        "ego_pose": token.ego_pose,
+        "ego_status": token.ego_status,
+        "command": np.int8(token.command),
+        "future": token.future,
+        "prev_index": np.int64(spec.prev),
+        "stage": np.int8(spec.stage),
+        "group": np.int64(spec.group),
+        "is_prev": np.bool_(spec.is_prev),
+        "perturbation": token.perturbation,
+        "time_s": np.float64(token.time_s),
+        "ego_id": np.int64(token.ego_id),
+        "ego_states": token.ego_states,
+        "agent_ids": token.agent_ids,
+        "agent_boxes": token.agent_boxes,
+        "agent_velocity": token.agent_velocity,
+        "agent_valid": token.agent_valid,
+        "light_state": token.light_states,
+        "route_lanes": token.route_lanes,
+        "route_roadblocks": token.route_roadblocks,
+    }
+
+
+def _write_chunk(path: pathlib.Path, rows: list[dict[str, np.ndarray]]) -> None:
+    arrays = {
+        name: np.stack([row[name] for row in rows]).astype(_TOKEN_ARRAYS[name])
+        for name in _TOKEN_ARRAYS
+    }
+    for name in _RAGGED:
+        arrays[f"{name}_count"] = np.array([len(row[name]) for row in rows], dtype=np.int64)
+        arrays[name] = np.concatenate([row[name] for row in rows]).astype(np.int64)
+    temporary = path.with_suffix(".tmp.npz")
+    with open(temporary, "wb") as handle:
+        np.savez(handle, **arrays)
+    os.replace(temporary, path)
+
+
+def _iter_chunk(path: pathlib.Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as data:
+        return {name: data[name] for name in data.files}
+
+
+def resolve_network(network: str | os.PathLike) -> tuple[pathlib.Path, str]:
+    """`"berlin"` -> the shipped Berlin network; else a path. Returns (path, name)."""
+    from memory_bank import berlin_network
+
+    if str(network) == "berlin":
+        return berlin_network(), "berlin"
+    path = pathlib.Path(network)
+    if not path.is_file():
+        raise ValueError(f"network {str(network)!r} does not exist; pass 'berlin' or a .net.xml")
+    return path, path.name
+
+
+def generate_split(
+    network: str | os.PathLike,
+    config: SplitConfig,
+    out_dir: str | os.PathLike,
+    *,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> pathlib.Path:
+    """Simulate, cut and render one split into `out_dir` (layout: module docstring).
+
+    Resumable: finished chunks of tokens are kept under `out_dir/.partial/` and reused by a
+    rerun with the same config; the manifest is written last, so a directory without one is
+    never mistaken for a complete split. The same network and config give byte-identical
+    files. ValueError for a bad network, zero tokens, or an existing split made with another
+    config (pass overwrite=True to replace it).
+    """
+    from tqdm import tqdm
+
+    path, name = resolve_network(network)
+    out = pathlib.Path(out_dir)
+    manifest_path = out / MANIFEST
+    if manifest_path.exists():
+        existing = json.loads(manifest_path.read_text())
+        if existing.get("config_digest") == config.digest() and not overwrite:
+            return out
+        if not overwrite:
+            raise ValueError(
+                f"{out} already holds split {existing.get('split')!r} made with another config; "
+                "pass overwrite=True (--overwrite) or choose another --out"
+            )
+    roadmap = RoadMap.from_sumo(path)
+    log = simulate(path, config.traffic_config, progress=progress)
+    specs = select_tokens(log, config)
+    if len(specs) == 0:
+        raise ValueError(
+            f"split {config.split!r} has zero tokens: no vehicle is logged over a full token "
+            f"window inside window_s={config.window_s}; widen the window or raise the traffic"
+        )
+    expected = (
+        config.tokens if not config.two_stage else config.tokens * (2 + 2 * config.stage2_per_group)
+    )
+    if len(specs) < expected:
+        raise ValueError(
+            f"split {config.split!r}: only {len(specs)} of {expected} tokens fit the log "
+            f"(window_s={config.window_s}, insert_rate_per_s={config.insert_rate_per_s}); "
+            "ask for fewer tokens, a longer window or more traffic"
+        )
+    if manifest_path.exists():
+        manifest_path.unlink()
+    partial = out / ".partial" / config.digest()
+    partial.mkdir(parents=True, exist_ok=True)
+    token_config = config.token_config
+    world = world_raster(roadmap, config.observation.world_resolution_m)
+    grid = pixel_grid(config.observation)
+    agent_now = int(np.flatnonzero(np.abs(token_config.agent_times()) < 1e-9)[0])
+    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    chunks = [partial / f"chunk_{i:05d}.npz" for i in range(0, len(specs), _CHUNK)]
+    bar = tqdm(total=len(specs), desc=f"tokens {config.split}", unit="tok", disable=not progress)
+    for c, chunk_path in enumerate(chunks):
+        start = c * _CHUNK
+        batch = specs[start : start + _CHUNK]
+        if chunk_path.exists():
+            bar.update(len(batch))
+            continue
+        rows = []
+        for i, spec in enumerate(batch):
+            if spec.vehicle not in cache:
+                cache[spec.vehicle] = (
+                    ego_state_series(log, spec.vehicle),
+                    driven_lanes(log, roadmap, spec.vehicle),
+                )
+            states, lanes = cache[spec.vehicle]
+            token = make_token(
+                log,
+                roadmap,
+                spec.vehicle,
+                spec.t0,
+                token_config,
+                states=states,
+                lanes=lanes,
+                perturbation=spec.perturbation,
+                index=start + i,
+            )
+            valid = token.agent_valid[agent_now]
+            observation = render_observation(
+                world,
+                token.ego_pose,
+                token.agent_boxes[agent_now][valid],
+                token.light_states[agent_now],
+                config.observation,
+                grid,
+            )
+            rows.append(_token_row(token, spec, observation))
+            bar.update(1)
+        _write_chunk(chunk_path, rows)
+    bar.close()
+    _assemble(out, chunks, len(specs), config, path, name, roadmap, log, token_config)
+    shutil.rmtree(out / ".partial", ignore_errors=True)
+    return out
+
+
+def _assemble(out, chunks, count, config, network_path, network_name, roadmap, log, token_config):
+    first = _iter_chunk(chunks[0])
+    files = {}
+    memmaps = {
+        name: np.lib.format.open_memmap(
+            out / f"{name}.npy",
+            mode="w+",
+            dtype=_TOKEN_ARRAYS[name],
+            shape=(count, *first[name].shape[1:]),
+        )
+        for name in _TOKEN_ARRAYS
+    }
+    ragged = {name: [] for name in _RAGGED}
+    counts = {name: [] for name in _RAGGED}
+    start = 0
+    for chunk_path in chunks:
+        data = _iter_chunk(chunk_path)
+        n = len(data["ego_pose"])
+        for name in _TOKEN_ARRAYS:
+            memmaps[name][start : start + n] = data[name]
+        for name in _RAGGED:
+            ragged[name].append(data[name])
+            counts[name].append(data[f"{name}_count"])
+        start += n
+    for array in memmaps.values():
+        array.flush()
+    del memmaps
+    stems = {"route_lanes": "route_lane", "route_roadblocks": "route_roadblock"}
+    for name in _RAGGED:
+        offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts[name]))]).astype(np.int64)
+        np.save(out / f"{stems[name]}_offsets.npy", offsets, allow_pickle=False)
+        np.save(
+            out / f"{name}.npy", np.concatenate(ragged[name]).astype(np.int64), allow_pickle=False
+        )
+    shutil.copyfile(network_path, out / NETWORK_FILE)
+    names = [
+        *list(_TOKEN_ARRAYS),
+        "route_lane_offsets",
+        "route_lanes",
+        "route_roadblock_offsets",
+        "route_roadblocks",
+    ]
+    for name in names:
+        file = out / f"{name}.npy"
+        array = np.load(file, mmap_mode="r", allow_pickle=False)
+        files[f"{name}.npy"] = {
+            "sha256": _sha256(file),
+            "shape": list(array.shape),
+            "dtype": str(array.dtype),
+            "bytes": file.stat().st_size,
+        }
+    files[NETWORK_FILE] = {
+        "sha256": _sha256(out / NETWORK_FILE),
+        "bytes": (out / NETWORK_FILE).stat().st_size,
+    }
+    stage = np.load(out / "stage.npy", allow_pickle=False)
+    is_prev = np.load(out / "is_prev.npy", allow_pickle=False)
+    command = np.load(out / "command.npy", allow_pickle=False)
+    obs = config.observation
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "split": config.split,
+        "seed": config.seed,
+        "two_stage": config.two_stage,
+        "network": {
+            "name": network_name,
+            "file": NETWORK_FILE,
+            "lane_graph_fingerprint": roadmap.graph.fingerprint,
+        },
+        "counts": {
+            "tokens": int(count),
+            "scored": int(np.sum(~is_prev & (stage == 1))),
+            "stage1": int(np.sum(stage == 1)),
+            "stage2": int(np.sum(stage == 2)),
+            "groups": int(np.sum(~is_prev & (stage == 1))) if config.two_stage else 0,
+            "vehicles_simulated": len(log.vehicle_ids),
+            "commands": {
+                n: int(np.sum(command == i))
+                for i, n in enumerate(("left", "forward", "right", "unknown"))
+            },
+        },
+        "sizes": {
+            "observation": [obs.size, obs.size, 3],
+            "observation_pixel_m": obs.pixel_m,
+            "agents": token_config.max_agents,
+            "agent_times_s": token_config.agent_times().tolist(),
+            "ego_state_times_s": token_config.ego_times(log.step_s).tolist(),
+            "light_links": len(roadmap.light_links),
+        },
+        "fields": {
+            "ego_states": list(EGO_STATE_FIELDS),
+            "agent_boxes": list(AGENT_BOX_FIELDS),
+            "ego_status": ["vx", "vy", "ax", "ay", "left", "forward", "right", "unknown"],
+            "command": ["left", "forward", "right", "unknown"],
+        },
+        "config": config.to_json(),
+        "config_digest": config.digest(),
+        "traffic": dataclasses.asdict(config.traffic_config),
+        "files": files,
+    }
+    temporary = out / (MANIFEST + ".tmp")
+    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    os.replace(temporary, out / MANIFEST)
+
+
+# --------------------------------------------------------------------------------- read
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Split:
+    """A split opened from disk. `arrays` maps a name (file stem) to a read-only memmap."""
+
+    directory: pathlib.Path
+    manifest: dict
+    arrays: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return int(self.manifest["counts"]["tokens"])
+
+    def __iter__(self) -> Iterator[Token]:
+        return (self.token(i) for i in range(len(self)))
+
+    @functools.cached_property
+    def agent_times(self) -> np.ndarray:
+        return np.asarray(self.manifest["sizes"]["agent_times_s"], dtype=np.float64)
+
+    @functools.cached_property
+    def ego_times(self) -> np.ndarray:
+        return np.asarray(self.manifest["sizes"]["ego_state_times_s"], dtype=np.float64)
+
+    def token(self, index: int) -> Token:
+        """The token at `index` (copies out of the memmaps); IndexError if out of range."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"token {index} out of range for split of {len(self)} tokens")
+        a = self.arrays
+
+        def ragged(name: str, stem: str) -> np.ndarray:
+            offsets = a[f"{stem}_offsets"]
+            return np.array(a[name][offsets[index] : offsets[index + 1]])
+
+        return Token(
+            index=index,
+            ego_pose=np.array(a["ego_pose"][index]),
+            ego_status=np.array(a["ego_status"][index]),
+            command=int(a["command"][index]),
+            future=np.array(a["future"][index]),
+            ego_times=self.ego_times,
+            ego_states=np.array(a["ego_states"][index]),
+            agent_times=self.agent_times,
+            agent_ids=np.array(a["agent_ids"][index]),
+            agent_boxes=np.array(a["agent_boxes"][index]),
+            agent_velocity=np.array(a["agent_velocity"][index]),
+            agent_valid=np.array(a["agent_valid"][index]),
+            light_states=np.array(a["light_state"][index]),
+            route_lanes=ragged("route_lanes", "route_lane"),
+            route_roadblocks=ragged("route_roadblocks", "route_roadblock"),
+            prev_index=int(a["prev_index"][index]),
+            stage=int(a["stage"][index]),
+            group=int(a["group"][index]),
+            is_prev=bool(a["is_prev"][index]),
+            perturbation=np.array(a["perturbation"][index]),
+            time_s=float(a["time_s"][index]),
+            ego_id=int(a["ego_id"][index]),
+        )
+
+    @functools.lru_cache(maxsize=1)  # noqa: B019 - one road map per open split is the point
+    def roadmap(self) -> RoadMap:
+        """The split's road map (from its copy of the network), checked against the manifest."""
+        roadmap = RoadMap.from_sumo(self.directory / NETWORK_FILE)
+        expected = self.manifest["network"]["lane_graph_fingerprint"]
+        if roadmap.graph.fingerprint != expected:
+            raise ValueError(
+                f"{self.directory / NETWORK_FILE} does not match the manifest's lane graph "
+                "(fingerprint differs); regenerate the split"
+            )
+        return roadmap
+
+
+def open_split(directory: str | os.PathLike, *, verify: str = "size") -> Split:
+    """Open a split directory memory-mapped.
+
+    verify: "none", "size" (every file present with the recorded size; default) or "full"
+    (also sha256). ValueError naming the file for a missing manifest (incomplete
+    generation), an unknown format version, or a missing / truncated / altered file.
+    """
+    if verify not in ("none", "size", "full"):
+        raise ValueError(f"verify must be 'none', 'size' or 'full', got {verify!r}")
+    directory = pathlib.Path(directory)
+    manifest_path = directory / MANIFEST
+    if not manifest_path.is_file():
+        raise ValueError(
+            f"{directory} has no {MANIFEST}: not a split, or its generation did not finish "
+            "(rerun `python -m scenes generate` with the same arguments to resume)"
+        )
+    manifest = json.loads(manifest_path.read_text())
+    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{manifest_path}: format {manifest.get('format')!r} version "
+            f"{manifest.get('format_version')!r}; this code reads {FORMAT!r} v{FORMAT_VERSION}"
+        )
+    arrays = {}
+    for file, entry in manifest["files"].items():
+        path = directory / file
+        if not path.is_file():
+            raise ValueError(f"split file {path} is missing; regenerate the split")
+        if verify != "none" and path.stat().st_size != entry["bytes"]:
+            raise ValueError(
+                f"split file {path} has {path.stat().st_size} bytes, manifest says "
+                f"{entry['bytes']} (truncated or replaced); regenerate the split"
+            )
+        if verify == "full" and _sha256(path) != entry["sha256"]:
+            raise ValueError(f"split file {path} does not match its sha256 in the manifest")
+        if file.endswith(".npy"):
+            arrays[file[: -len(".npy")]] = np.load(path, mmap_mode="r", allow_pickle=False)
+    return Split(directory=directory, manifest=manifest, arrays=arrays)
+
+
+__all__ = [
+    "FORMAT_VERSION",
+    "Split",
+    "SplitConfig",
+    "generate_split",
+    "open_split",
+    "resolve_network",
+    "select_tokens",
+]

@@ -1,0 +1,179 @@
+"""The onboard observation: an ego-centric raster limited to sensor range and line of sight.
+
+A top-down, ego-aligned image (x forward = up, y left = left) around a roof sensor
+`sensor_offset_m` ahead of the rear axle: road surface, lane markings, stop lines,
+crosswalks, traffic-light states at the start of signalised connectors and other vehicles.
+Everything farther than `range_m` from the sensor, or hidden behind a vehicle as seen from
+the sensor (ray casting against the vehicles' boxes), is black: the planner only sees what
+a real sensor would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import shapely
+
+from scenes.geometry import from_frame, to_frame
+from scenes.world import CROSSWALK, MARKING, OFFROAD, WorldRaster
+
+# Colours (RGB, uint8) of surface classes, indexed by class id.
+SURFACE_COLOURS = np.array(
+    [
+        [34, 52, 34],  # offroad
+        [96, 96, 96],  # road
+        [170, 170, 170],  # crosswalk (striped in `_colourise`)
+        [235, 235, 235],  # lane marking
+        [255, 255, 255],  # stop line
+    ],
+    dtype=np.uint8,
+)
+VEHICLE_COLOUR = np.array([40, 90, 230], dtype=np.uint8)
+UNSEEN_COLOUR = np.array([0, 0, 0], dtype=np.uint8)
+LIGHT_COLOURS = {
+    ord("r"): (230, 30, 30),
+    ord("u"): (230, 140, 30),  # red-yellow
+    ord("y"): (240, 210, 30),
+    ord("Y"): (240, 210, 30),
+    ord("g"): (30, 200, 70),
+    ord("G"): (30, 200, 70),
+    ord("s"): (30, 200, 70),  # green after stop (right on red)
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservationConfig:
+    """Size and reach of the onboard raster.
+
+    size: H = W pixels; range_m: sensor range (m) and the forward extent of the image; the
+    image spans range_m ahead of the sensor and range_m / 2 to each side, so a pixel is
+    range_m / size metres. The priors reach 100 m, three times past this default.
+    """
+
+    size: int = 64
+    range_m: float = 32.0
+    sensor_offset_m: float = 1.5
+    world_resolution_m: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.size < 8 or self.range_m <= 0:
+            raise ValueError(f"size={self.size} must be >= 8 and range_m={self.range_m} > 0")
+
+    @property
+    def pixel_m(self) -> float:
+        """Metres per pixel."""
+        return self.range_m / self.size
+
+
+def pixel_grid(config: ObservationConfig) -> np.ndarray:
+    """float64 [H, W, 2] ego-frame (rear axle) coordinates of pixel centres; row 0 = far."""
+    n, p = config.size, config.pixel_m
+    forward = (n - np.arange(n) - 0.5) * p + config.sensor_offset_m
+    lateral = (n / 2 - np.arange(n) - 0.5) * p
+    return np.stack(np.meshgrid(forward, lateral, indexing="ij"), axis=-1)
+
+
+def first_hits(
+    sensor: np.ndarray, points: np.ndarray, boxes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ray casting from `sensor` [2] to each point [P, 2] against oriented boxes [B, 5].
+
+    boxes: centre x, y, yaw, length, width (same frame as the points). Returns
+    (hit int64 [P]: index of the first box the segment sensor -> point enters, -1 if none;
+    inside bool [P]: the point lies in that box). Slab method in each box's frame.
+    """
+    if len(boxes) == 0:
+        return np.full(len(points), -1, dtype=np.int64), np.zeros(len(points), dtype=bool)
+    c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
+    half = np.stack([boxes[:, 3], boxes[:, 4]], axis=-1) / 2.0  # [B, 2]
+
+    def local(xy: np.ndarray) -> np.ndarray:
+        dx = xy[..., 0, None] - boxes[:, 0]
+        dy = xy[..., 1, None] - boxes[:, 1]
+        return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+    origin = local(sensor)  # [B, 2]
+    target = local(points)  # [P, B, 2]
+    direction = target - origin
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / direction
+        t1 = (-half - origin) * inv
+        t2 = (half - origin) * inv
+    t1 = np.where(np.abs(direction) < 1e-12, np.where(np.abs(origin) <= half, -np.inf, np.inf), t1)
+    t2 = np.where(np.abs(direction) < 1e-12, np.where(np.abs(origin) <= half, np.inf, -np.inf), t2)
+    t_enter = np.minimum(t1, t2).max(axis=-1)
+    t_exit = np.maximum(t1, t2).min(axis=-1)
+    hit = (t_enter <= t_exit) & (t_exit >= 0.0) & (t_enter <= 1.0)
+    t_enter = np.where(hit, np.maximum(t_enter, 0.0), np.inf)
+    first = np.argmin(t_enter, axis=1)
+    any_hit = np.isfinite(t_enter[np.arange(len(points)), first])
+    inside_box = (np.abs(target) <= half).all(axis=-1)
+    inside = any_hit & inside_box[np.arange(len(points)), first]
+    return np.where(any_hit, first, -1).astype(np.int64), inside
+
+
+def colourise(classes: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """uint8 [..., 3] colours of surface classes [...] at map points xy [..., 2] (zebra
+    stripes on crosswalks come from the map coordinates, so they are fixed to the world)."""
+    rgb = SURFACE_COLOURS[classes]
+    stripes = (classes == CROSSWALK) & ((np.floor((xy[..., 0] + xy[..., 1]) / 0.7) % 2) == 0)
+    rgb[stripes] = SURFACE_COLOURS[MARKING]
+    return rgb
+
+
+def render_observation(
+    world: WorldRaster,
+    pose: np.ndarray,
+    agent_boxes: np.ndarray,
+    light_states: np.ndarray | None,
+    config: ObservationConfig,
+    grid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Render one onboard raster.
+
+    pose: [3] ego rear-axle x, y (m), yaw (rad), map frame. agent_boxes: [A, 5] map-frame
+    boxes present now (centre x, y, yaw, length, width). light_states: uint8 [K] link states
+    (`RoadMap.light_links` order) or None for no lights. Returns uint8 [H, W, 3].
+    """
+    grid = pixel_grid(config) if grid is None else grid
+    shape = grid.shape[:2]
+    local = grid.reshape(-1, 2)
+    world_xy = from_frame(local, pose)
+    classes = world.lookup(world_xy)
+    rgb = colourise(classes, world_xy)
+
+    if light_states is not None and len(world.light_patches):
+        reach = config.range_m + config.sensor_offset_m + 5.0
+        view = shapely.box(pose[0] - reach, pose[1] - reach, pose[0] + reach, pose[1] + reach)
+        for k in world.light_tree.query(view):
+            colour = LIGHT_COLOURS.get(int(light_states[k]))
+            if colour is None:
+                continue
+            inside = shapely.contains_xy(world.light_patches[k], world_xy[:, 0], world_xy[:, 1])
+            on_road = inside & (classes != OFFROAD)
+            rgb[on_road] = colour
+
+    sensor = np.array([config.sensor_offset_m, 0.0])
+    if len(agent_boxes):
+        local_boxes = np.asarray(agent_boxes, dtype=np.float64).copy()
+        local_boxes[:, :3] = to_frame(local_boxes[:, :3], pose)
+        hit, inside = first_hits(sensor, local, local_boxes)
+        rgb[hit >= 0] = UNSEEN_COLOUR
+        rgb[inside] = VEHICLE_COLOUR
+    distance = np.linalg.norm(local - sensor, axis=1)
+    rgb[distance > config.range_m] = UNSEEN_COLOUR
+    return rgb.reshape(*shape, 3)
+
+
+__all__ = [
+    "LIGHT_COLOURS",
+    "ObservationConfig",
+    "SURFACE_COLOURS",
+    "UNSEEN_COLOUR",
+    "VEHICLE_COLOUR",
+    "colourise",
+    "first_hits",
+    "pixel_grid",
+    "render_observation",
+]

@@ -1,0 +1,156 @@
+"""Street-level views of the static world, for the memory bank.
+
+A forward-looking pinhole camera on a capture car (no other vehicles, no light states):
+each pixel below the horizon is cast onto the ground plane and coloured by the world
+raster's surface class, with distance haze; pixels above the horizon are sky. Curves,
+junctions, stop lines and crosswalks tens of metres ahead are visible, as in a
+street-view panorama's forward crop.
+
+Appearance drift (capture time differs from drive time): a per-image colour gain, tint and
+sky shift drawn from a seed and the rounded capture pose, so a pose renders the same way
+every time for one seed, and `drift` scales how far captures stray from the nominal look.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from scenes.observation import colourise
+from scenes.roadmap import RoadMap
+from scenes.world import world_raster
+
+RENDERER_VERSION = "street_view_v1"
+SKY_COLOUR = np.array([150.0, 185.0, 225.0])
+HAZE_COLOUR = np.array([190.0, 200.0, 210.0])
+
+
+@dataclasses.dataclass(frozen=True)
+class StreetViewConfig:
+    """Camera of the capture car.
+
+    size: H = W pixels; fov_deg: horizontal (= vertical) field of view; height_m: camera
+    height; pitch_deg: downward tilt; forward_m: camera ahead of the rear axle; max_range_m:
+    ground farther than this is haze; drift: appearance-drift strength (0 = none, 1 = strong);
+    seed: seeds the drift.
+    """
+
+    size: int = 64
+    fov_deg: float = 90.0
+    height_m: float = 2.5
+    pitch_deg: float = 5.0
+    forward_m: float = 1.5
+    max_range_m: float = 80.0
+    drift: float = 0.0
+    seed: int = 0
+    world_resolution_m: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.size < 8 or not 10.0 <= self.fov_deg <= 170.0 or self.height_m <= 0:
+            raise ValueError(
+                f"street view needs size >= 8 (got {self.size}), 10 <= fov_deg <= 170 "
+                f"(got {self.fov_deg}) and height_m > 0 (got {self.height_m})"
+            )
+        if self.drift < 0:
+            raise ValueError(f"drift={self.drift} must be >= 0")
+
+
+def ground_rays(config: StreetViewConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pixel ground hits of the camera.
+
+    Returns (xy float64 [H, W, 2]: ego-frame ground point of each pixel (rear axle origin),
+    distance float64 [H, W]: ground distance from the camera (inf above the horizon),
+    sky float64 [H, W]: 0 at the horizon .. 1 at the top, for the sky gradient).
+    """
+    n = config.size
+    focal = (n / 2) / np.tan(np.deg2rad(config.fov_deg) / 2)
+    u = (np.arange(n) + 0.5 - n / 2) / focal  # right
+    v = (np.arange(n) + 0.5 - n / 2) / focal  # down
+    uu, vv = np.meshgrid(u, v)  # [H, W]
+    pitch = np.deg2rad(config.pitch_deg)
+    # Camera axes in the ego frame (x forward, y left, z up).
+    forward = np.array([np.cos(pitch), 0.0, -np.sin(pitch)])
+    right = np.array([0.0, -1.0, 0.0])
+    down = np.array([-np.sin(pitch), 0.0, -np.cos(pitch)])
+    rays = forward + uu[..., None] * right + vv[..., None] * down
+    with np.errstate(divide="ignore"):
+        t = np.where(rays[..., 2] < -1e-9, config.height_m / -rays[..., 2], np.inf)
+    ground = rays[..., :2] * np.where(np.isfinite(t), t, 0.0)[..., None]
+    ground[..., 0] += config.forward_m
+    distance = np.where(
+        np.isfinite(t),
+        np.linalg.norm(rays[..., :2] * np.where(np.isfinite(t), t, 0.0)[..., None], axis=-1),
+        np.inf,
+    )
+    elevation = rays[..., 2] / np.linalg.norm(rays, axis=-1)
+    sky = np.clip(elevation / max(np.sin(np.deg2rad(config.fov_deg) / 2), 1e-6), 0.0, 1.0)
+    return ground, distance, sky
+
+
+def _drift(config: StreetViewConfig, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-image colour gain [n, 3] and offset [n, 3] from the seed and the rounded pose."""
+    n = len(poses)
+    if config.drift == 0:
+        return np.ones((n, 3)), np.zeros((n, 3))
+    gain = np.empty((n, 3))
+    offset = np.empty((n, 3))
+    cells = np.round(poses[:, :2]).astype(np.int64)
+    for i in range(n):
+        rng = np.random.default_rng(
+            [config.seed, int(cells[i, 0]) & 0xFFFFFFFF, int(cells[i, 1]) & 0xFFFFFFFF]
+        )
+        brightness = 1.0 + config.drift * rng.normal(0.0, 0.25)
+        gain[i] = np.clip(brightness * (1.0 + config.drift * rng.normal(0.0, 0.08, 3)), 0.2, 2.0)
+        offset[i] = config.drift * rng.normal(0.0, 12.0, 3)
+    return gain, offset
+
+
+def make_renderer(
+    graph: object = None, network_path: str | os.PathLike | None = None, **options: object
+):
+    """Street-view renderer for `memory_bank.MemoryBank.build`.
+
+    graph: the bank's LaneGraph (unused: the world comes from the network file, which
+    holds junctions and crossings that a lane graph does not); network_path: the SUMO
+    network; options: `StreetViewConfig` fields (size, fov_deg, drift, seed, ...).
+    Returns render(poses float64 [n, 3] map-frame x, y (m), yaw (rad)) -> uint8 [n, H, W, 3].
+    """
+    del graph
+    if network_path is None:
+        raise ValueError("make_renderer needs network_path, the SUMO .net.xml of the bank's map")
+    config = StreetViewConfig(**options)
+    roadmap = RoadMap.from_sumo(network_path)
+    world = world_raster(roadmap, config.world_resolution_m)
+    ground, distance, sky = ground_rays(config)
+    below = np.isfinite(distance)
+    haze = np.clip(distance / config.max_range_m, 0.0, 1.0) ** 1.5
+    haze = np.where(below, haze, 1.0)[..., None]
+    ground_flat = ground.reshape(-1, 2)
+    sky_rgb = (
+        SKY_COLOUR * (1.0 - 0.35 * sky[..., None]) + np.array([0.0, 0.0, 20.0]) * sky[..., None]
+    )
+
+    def render(poses: np.ndarray) -> np.ndarray:
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.ndim != 2 or poses.shape[1] != 3 or not np.isfinite(poses).all():
+            raise ValueError(f"poses must be finite float [n, 3] (x, y, yaw), got {poses.shape}")
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        x = poses[:, 0, None] + c[:, None] * ground_flat[:, 0] - s[:, None] * ground_flat[:, 1]
+        y = poses[:, 1, None] + s[:, None] * ground_flat[:, 0] + c[:, None] * ground_flat[:, 1]
+        xy = np.stack([x, y], axis=-1).reshape(len(poses), config.size, config.size, 2)
+        surface = colourise(world.lookup(xy), xy).astype(np.float64)
+        image = surface * (1.0 - haze) + HAZE_COLOUR * haze
+        image = np.where(below[..., None], image, sky_rgb)
+        gain, offset = _drift(config, poses)
+        image = image * gain[:, None, None, :] + offset[:, None, None, :]
+        return np.clip(np.round(image), 0, 255).astype(np.uint8)
+
+    render.name = (
+        f"{RENDERER_VERSION}(size={config.size},fov={config.fov_deg},drift={config.drift})"
+    )
+    return render
+
+
+__all__ = ["RENDERER_VERSION", "StreetViewConfig", "ground_rays", "make_renderer"]
