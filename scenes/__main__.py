@@ -1,0 +1,172 @@
+"""Command line: `python -m scenes generate | build-bank | info` (see --help of each)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+from scenes.dataset import SplitConfig, generate_split, open_split, resolve_network
+from scenes.observation import ObservationConfig
+
+
+def _generate(args: argparse.Namespace) -> int:
+    window = tuple(args.window) if args.window else SplitConfig.window_s
+    config = SplitConfig(
+        split=args.split,
+        seed=args.seed,
+        tokens=args.tokens,
+        two_stage=args.two_stage,
+        window_s=(float(window[0]), float(window[1])),
+        insert_rate_per_s=args.rate,
+        stage2_per_group=args.stage2_per_group,
+        max_agents=args.max_agents,
+        observation=ObservationConfig(size=args.size, range_m=args.range),
+    )
+    out = generate_split(
+        args.network, config, args.out, progress=not args.quiet, overwrite=args.overwrite
+    )
+    split = open_split(out)
+    if not args.quiet:
+        print(f"{out}: {len(split)} tokens, counts {json.dumps(split.manifest['counts'])}")
+    return 0
+
+
+def _build_bank(args: argparse.Namespace) -> int:
+    from memory_bank import LaneGraph
+    from memory_bank.bank import Imperfections, MemoryBank
+    from scenes.encoder import make_encoder
+    from scenes.street_view import make_renderer
+
+    path, name = resolve_network(args.network)
+    graph = LaneGraph.from_sumo(path)
+    render = make_renderer(graph, path, size=args.size, drift=args.drift, seed=args.seed)
+    encode = make_encoder()
+    MemoryBank.build(
+        graph, encode, render,
+        spacing=args.spacing, batch_size=args.batch_size, dtype=args.dtype,
+        imperfections=Imperfections(missing_rate=args.missing_rate,
+                                    duplicate_rate=args.duplicate_rate,
+                                    position_noise=args.position_noise, seed=args.seed),
+        encoder_name=encode.name, renderer_name=render.name, map_name=name,
+        directory=args.out, overwrite=args.overwrite, progress=not args.quiet,
+    )  # fmt: skip
+    if not args.quiet:
+        print(f"memory bank of {name} written to {args.out}")
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    split = open_split(args.directory, verify="full" if args.verify else "size")
+    manifest = dict(split.manifest)
+    manifest.pop("files")
+    print(json.dumps(manifest, indent=2, sort_keys=True))
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(prog="python -m scenes", description=__doc__)
+    commands = top.add_subparsers(dest="command", required=True)
+
+    g = commands.add_parser(
+        "generate",
+        help="simulate SUMO traffic and write one split (resumable, seeded)",
+        description="Simulate SUMO traffic on a network and write one split of tokens: "
+        "manifest.json plus memory-mappable .npy arrays. Rerunning with the same arguments "
+        "resumes an interrupted run; the same seed gives byte-identical files.",
+    )
+    g.add_argument(
+        "--network",
+        default="berlin",
+        help="'berlin' (the OSM Berlin network shipped with SUMO) or a .net.xml path",
+    )
+    g.add_argument("--split", required=True, help="split name recorded in the manifest")
+    g.add_argument(
+        "--seed", type=int, default=0, help="seed of traffic, token choice, perturbations"
+    )
+    g.add_argument(
+        "--tokens",
+        type=int,
+        required=True,
+        help="number of tokens; with --two-stage the number of stage-1 entries "
+        "(each adds its predecessor and 2 x --stage2-per-group stage-2 tokens)",
+    )
+    g.add_argument(
+        "--two-stage",
+        action="store_true",
+        help="navhard-like: stage-2 tokens from perturbed ego starts at t = 4 s",
+    )
+    g.add_argument(
+        "--stage2-per-group",
+        type=int,
+        default=4,
+        help="perturbed stage-2 starts per entry (default 4)",
+    )
+    g.add_argument(
+        "--window",
+        type=float,
+        nargs=2,
+        metavar=("START", "END"),
+        help="simulation seconds allowed for t = 0 (default 20 140); use different "
+        "windows or seeds for different splits",
+    )
+    g.add_argument("--rate", type=float, default=1.5, help="vehicle departures per second (1.5)")
+    g.add_argument("--max-agents", type=int, default=32, help="agent slots per token (32)")
+    g.add_argument("--size", type=int, default=64, help="observation size in pixels (64)")
+    g.add_argument("--range", type=float, default=32.0, help="sensor range in metres (32)")
+    g.add_argument("--out", required=True, help="output directory of the split")
+    g.add_argument("--overwrite", action="store_true", help="replace a split made with other args")
+    g.add_argument("--quiet", action="store_true", help="no progress bars")
+    g.set_defaults(run=_generate)
+
+    b = commands.add_parser(
+        "build-bank",
+        help="render street views of a network and build its memory bank",
+        description="Render a street view at every bank node (every --spacing m along every "
+        "lane), encode it with the frozen random-feature encoder, and write the bank through "
+        "memory_bank (resumable).",
+    )
+    b.add_argument("--network", default="berlin", help="'berlin' or a .net.xml path")
+    b.add_argument("--out", required=True, help="bank directory")
+    b.add_argument("--spacing", type=float, default=5.0, help="metres between nodes (5)")
+    b.add_argument("--size", type=int, default=64, help="street-view image size (64)")
+    b.add_argument(
+        "--drift",
+        type=float,
+        default=0.1,
+        help="appearance drift between capture and drive, 0 = none (0.1)",
+    )
+    b.add_argument("--missing-rate", type=float, default=0.0, help="share of nodes without image")
+    b.add_argument(
+        "--duplicate-rate",
+        type=float,
+        default=0.0,
+        help="share of nodes sharing the previous node's capture",
+    )
+    b.add_argument("--position-noise", type=float, default=0.0, help="node position error (m)")
+    b.add_argument("--dtype", default="float32", choices=("float32", "float16", "int8"))
+    b.add_argument("--batch-size", type=int, default=256, help="images per render/encode call")
+    b.add_argument("--seed", type=int, default=0, help="seed of drift and imperfections")
+    b.add_argument("--overwrite", action="store_true", help="replace an existing bank")
+    b.add_argument("--quiet", action="store_true", help="no progress bars")
+    b.set_defaults(run=_build_bank)
+
+    i = commands.add_parser("info", help="print a split's manifest (without the file list)")
+    i.add_argument("directory", type=pathlib.Path)
+    i.add_argument("--verify", action="store_true", help="check every file's sha256")
+    i.set_defaults(run=_info)
+    return top
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
