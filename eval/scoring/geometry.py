@@ -1,0 +1,227 @@
+"""Boxes, object tracks at the scoring rate, and fast box-box intersection tests."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from eval.scoring.config import VehicleConfig
+from eval.scoring.inputs import AGENT_KINDS, ObjectKind, Objects
+from eval.scoring.simulation import State, wrap_angle
+
+# Corner order of nuPlan/PDM ego boxes (BBCoordsIndex): the front bumper is 0 -> 3.
+FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT, CENTER = range(5)
+
+
+@dataclass(frozen=True, eq=False)
+class Tracks:
+    """Object boxes at the scoring steps (t_k = k dt), world frame.
+
+    Attributes:
+        ids: (A,) object ids.
+        pose: (A, S, 3) box centre x, y [m], heading [rad].
+        size: (A, 2) length, width [m].
+        velocity: (A, S, 2) world-frame velocity [m/s].
+        valid: (A, S) bool, the object exists at that step.
+        is_agent: (A,) bool, vehicle / pedestrian / bicycle (else static object).
+        is_static: (A,) bool, ``ObjectKind.STATIC``.
+        first_speed: (A,) speed at the object's first valid step (NAVSIM types
+            collisions with the object's first observation).
+    """
+
+    ids: tuple[str, ...]
+    pose: np.ndarray
+    size: np.ndarray
+    velocity: np.ndarray
+    valid: np.ndarray
+    is_agent: np.ndarray
+    is_static: np.ndarray
+    first_speed: np.ndarray
+
+    @property
+    def speed(self) -> np.ndarray:
+        """(A, S) speed [m/s]."""
+        return np.hypot(self.velocity[..., 0], self.velocity[..., 1])
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(A, S, 4, 2) box corners: front-left, rear-left, rear-right, front-right."""
+        return box_corners(self.pose, self.size[:, None, 0], self.size[:, None, 1])
+
+
+def box_corners(pose: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """Corners (..., 4, 2) of boxes centred at pose (..., 3) with length/width (...)."""
+    cos, sin = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    half_l, half_w = 0.5 * np.asarray(length), 0.5 * np.asarray(width)
+    signs_l = np.array([1.0, -1.0, -1.0, 1.0])
+    signs_w = np.array([1.0, 1.0, -1.0, -1.0])
+    dl = half_l[..., None] * signs_l
+    dw = half_w[..., None] * signs_w
+    x = pose[..., 0, None] + dl * cos[..., None] - dw * sin[..., None]
+    y = pose[..., 1, None] + dl * sin[..., None] + dw * cos[..., None]
+    return np.stack([x, y], axis=-1)
+
+
+def ego_coords(states: np.ndarray, vehicle: VehicleConfig) -> np.ndarray:
+    """Ego box corners and centre (..., 5, 2) from rear-axle states (..., 11).
+
+    Order: front-left, rear-left, rear-right, front-right, centre (PDM's BBCoordsIndex).
+    The box centre is ``rear_axle_to_center`` ahead of the rear axle.
+    """
+    heading = states[..., State.HEADING]
+    cos, sin = np.cos(heading), np.sin(heading)
+    centre = np.stack(
+        [
+            states[..., State.X] + vehicle.rear_axle_to_center * cos,
+            states[..., State.Y] + vehicle.rear_axle_to_center * sin,
+            heading,
+        ],
+        axis=-1,
+    )
+    corners = box_corners(centre, np.full(heading.shape, vehicle.length), vehicle.width)
+    return np.concatenate([corners, centre[..., None, :2]], axis=-2)
+
+
+def tracks_at(objects: Objects, times: np.ndarray) -> Tracks:
+    """Interpolate annotated objects to ``times`` [s] (x, y, unwrapped heading, velocity).
+
+    An object is valid at t when both bracketing annotations are valid (or t hits a valid
+    annotation exactly); outside the annotated span it does not exist.
+    """
+    num = objects.num_objects
+    kinds = np.asarray(objects.kinds)
+    if num == 0:
+        return Tracks(
+            ids=(),
+            pose=np.zeros((0, len(times), 3)),
+            size=np.zeros((0, 2)),
+            velocity=np.zeros((0, len(times), 2)),
+            valid=np.zeros((0, len(times)), dtype=bool),
+            is_agent=np.zeros(0, dtype=bool),
+            is_static=np.zeros(0, dtype=bool),
+            first_speed=np.zeros(0),
+        )
+    base = np.asarray(objects.times, dtype=np.float64)
+    valid = np.asarray(objects.valid, dtype=bool)
+    pose = np.asarray(objects.pose, dtype=np.float64)
+    velocity = np.asarray(objects.velocity, dtype=np.float64)
+    if len(base) == 1:
+        index = np.zeros(len(times), dtype=int)
+        frac = np.zeros(len(times))
+        upper = index
+        inside = np.abs(times - base[0]) < 1e-9
+    else:
+        index = np.clip(np.searchsorted(base, times, side="right") - 1, 0, len(base) - 2)
+        frac = np.clip((times - base[index]) / (base[index + 1] - base[index]), 0.0, 1.0)
+        upper = index + 1
+        inside = (times >= base[0] - 1e-9) & (times <= base[-1] + 1e-9)
+    heading = np.unwrap(pose[..., 2], axis=-1)
+    values = np.concatenate([pose[..., :2], heading[..., None], velocity], axis=-1)
+    low, high = values[:, index], values[:, upper]
+    out = low + frac[None, :, None] * (high - low)
+    exact_low = frac < 1e-9
+    exact_high = frac > 1 - 1e-9
+    valid_t = (
+        (valid[:, index] & valid[:, upper])
+        | (exact_low[None, :] & valid[:, index])
+        | (exact_high[None, :] & valid[:, upper])
+    ) & inside[None, :]
+    out_pose = np.concatenate([out[..., :2], wrap_angle(out[..., 2:3])], axis=-1)
+    speed = np.hypot(out[..., 3], out[..., 4])
+    first = np.argmax(valid_t, axis=1)
+    first_speed = np.where(valid_t.any(axis=1), speed[np.arange(num), first], 0.0)
+    return Tracks(
+        ids=tuple(objects.ids),
+        pose=out_pose,
+        size=np.asarray(objects.size, dtype=np.float64),
+        velocity=out[..., 3:5],
+        valid=valid_t,
+        is_agent=np.isin(kinds, [k.value for k in AGENT_KINDS]),
+        is_static=kinds == ObjectKind.STATIC.value,
+        first_speed=first_speed,
+    )
+
+
+def constant_velocity_tracks(tracks: Tracks, num_steps: int, dt: float) -> Tracks:
+    """Forecast the objects valid at step 0 at constant velocity for ``num_steps`` steps.
+
+    PDM-Closed's view of the future: boxes move along their current velocity, heading
+    kept. Objects not valid at step 0 are dropped.
+    """
+    keep = tracks.valid[:, 0]
+    pose0 = tracks.pose[keep, 0]
+    velocity0 = tracks.velocity[keep, 0]
+    steps = np.arange(num_steps) * dt
+    pose = np.repeat(pose0[:, None, :], num_steps, axis=1)
+    pose[..., :2] += velocity0[:, None, :] * steps[None, :, None]
+    return Tracks(
+        ids=tuple(i for i, k in zip(tracks.ids, keep, strict=True) if k),
+        pose=pose,
+        size=tracks.size[keep],
+        velocity=np.repeat(velocity0[:, None, :], num_steps, axis=1),
+        valid=np.ones((int(keep.sum()), num_steps), dtype=bool),
+        is_agent=tracks.is_agent[keep],
+        is_static=tracks.is_static[keep],
+        first_speed=np.hypot(velocity0[:, 0], velocity0[:, 1]),
+    )
+
+
+def quads_intersect(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Do convex quadrilaterals (rectangles) intersect, touching included?
+
+    Separating-axis test on the edge normals of both. Args broadcast: (..., 4, 2) each.
+    Returns bool (...).
+    """
+    separated = np.zeros(np.broadcast_shapes(first.shape[:-2], second.shape[:-2]), dtype=bool)
+    for quad in (first, second):
+        for edge in range(2):
+            axis = quad[..., edge + 1, :] - quad[..., edge, :]
+            normal = np.stack([-axis[..., 1], axis[..., 0]], axis=-1)[..., None, :]
+            proj_a = np.sum(first * normal, axis=-1)
+            proj_b = np.sum(second * normal, axis=-1)
+            separated |= (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
+    return ~separated
+
+
+def candidate_pairs(
+    ego_corners: np.ndarray, object_corners: np.ndarray, object_valid: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    """Indices (row, step, object) where an ego box and an object box intersect.
+
+    Args:
+        ego_corners: (B, S, 4, 2) ego boxes per row and step.
+        object_corners: (A, S, 4, 2) object boxes at the same steps.
+        object_valid: (A, S) bool.
+    Returns:
+        (rows, steps, objects) index arrays, sorted by step, then row, then object.
+    """
+    if object_corners.shape[0] == 0:
+        empty = np.zeros(0, dtype=int)
+        return empty, empty, empty
+    ego_centre = ego_corners.mean(axis=-2)  # (B, S, 2)
+    ego_radius = np.linalg.norm(ego_corners[..., 0, :] - ego_centre, axis=-1)
+    obj_centre = object_corners.mean(axis=-2)  # (A, S, 2)
+    obj_radius = np.linalg.norm(object_corners[..., 0, :] - obj_centre, axis=-1)
+    delta = ego_centre[:, None] - obj_centre[None]  # (B, A, S, 2)
+    close = np.einsum("basi,basi->bas", delta, delta) <= (
+        ego_radius[:, None] + obj_radius[None]
+    ) ** 2
+    close &= object_valid[None]
+    rows, objs, steps = np.nonzero(close)
+    if len(rows):
+        hit = quads_intersect(ego_corners[rows, steps], object_corners[objs, steps])
+        rows, objs, steps = rows[hit], objs[hit], steps[hit]
+    order = np.lexsort((objs, rows, steps))
+    return rows[order], steps[order], objs[order]
+
+
+def bearing(ego_states: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Absolute angle [rad] between the ego heading and the direction rear axle -> point.
+
+    Args:
+        ego_states: (..., 11) states; points: (..., 2).
+    """
+    dx = points[..., 0] - ego_states[..., State.X]
+    dy = points[..., 1] - ego_states[..., State.Y]
+    return np.abs(wrap_angle(np.arctan2(dy, dx) - ego_states[..., State.HEADING]))

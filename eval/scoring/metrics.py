@@ -1,0 +1,466 @@
+"""The EPDMS sub-metrics of simulated ego states (NAVSIM v2 ``PDMScorer``), batched over rows.
+
+Every function takes simulated states (B, T, 11) on the scoring grid t_k = k dt and
+returns one value per row. Map areas use strict point-in-polygon tests (a point on a
+boundary is outside), as shapely's ``within``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from time import perf_counter
+
+import numpy as np
+import shapely
+
+from eval.scoring.comfort import history_comfort
+from eval.scoring.config import ScoringConfig
+from eval.scoring.geometry import (
+    CENTER,
+    FRONT_LEFT,
+    FRONT_RIGHT,
+    Tracks,
+    bearing,
+    candidate_pairs,
+    ego_coords,
+)
+from eval.scoring.inputs import RedLights, Scene
+from eval.scoring.simulation import State
+
+# Collision types (nuplan CollisionType).
+STOPPED_EGO, STOPPED_TRACK, ACTIVE_FRONT, ACTIVE_REAR, ACTIVE_LATERAL = range(5)
+
+
+@dataclass(frozen=True, eq=False)
+class MapContext:
+    """A scene's map prepared once for fast queries.
+
+    Attributes:
+        polygons: (N,) prepared polygons (lanes, then roadblocks, intersections, carparks).
+        bounds: (N, 4) their bounds (xmin, ymin, xmax, ymax).
+        is_lane: (N,) lane or lane connector.
+        is_drivable: (N,) roadblock, intersection or carpark.
+        is_intersection: (N,).
+        on_route: (N,) lane/connector on the route.
+        centerline: the route centerline.
+        light_polygons: (P,) red-light candidate polygons.
+        light_bounds: (P, 4) their bounds.
+    """
+
+    polygons: np.ndarray
+    bounds: np.ndarray
+    is_lane: np.ndarray
+    is_drivable: np.ndarray
+    is_intersection: np.ndarray
+    on_route: np.ndarray
+    centerline: shapely.LineString
+    light_polygons: np.ndarray
+    light_bounds: np.ndarray
+
+
+def prepare_map(scene: Scene) -> MapContext:
+    """Build the ``MapContext`` of a scene."""
+    areas = scene.map
+    lanes = np.asarray(areas.lanes, dtype=object)
+    groups = [
+        lanes,
+        np.asarray(areas.roadblocks, dtype=object),
+        np.asarray(areas.intersections, dtype=object),
+        np.asarray(areas.carparks, dtype=object),
+    ]
+    sizes = [len(g) for g in groups]
+    kind = np.repeat(np.arange(4), sizes)
+    geometries = np.concatenate(groups) if sum(sizes) else np.empty(0, dtype=object)
+    route = set(scene.route.lane_ids)
+    on_route = np.zeros(len(geometries), dtype=bool)
+    on_route[: sizes[0]] = [lane_id in route for lane_id in areas.lane_ids]
+    lights = np.asarray(scene.red_lights.polygons, dtype=object)
+    shapely.prepare(geometries)
+    return MapContext(
+        polygons=geometries,
+        bounds=shapely.bounds(geometries).reshape(-1, 4),
+        is_lane=kind == 0,
+        is_drivable=kind >= 1,
+        is_intersection=kind == 2,
+        on_route=on_route,
+        centerline=shapely.LineString(np.asarray(scene.route.centerline, dtype=np.float64)),
+        light_polygons=lights,
+        light_bounds=shapely.bounds(lights).reshape(-1, 4),
+    )
+
+
+def red_light_states(lights: RedLights, num_steps: int, dt: float) -> np.ndarray:
+    """(P, S) bool: light p red at step k (state of the latest ``lights.times <= k dt``)."""
+    red = np.asarray(lights.red, dtype=bool)
+    if red.size == 0:
+        return np.zeros((len(lights.polygons), num_steps), dtype=bool)
+    times = np.asarray(lights.times, dtype=np.float64)
+    index = np.searchsorted(times, np.arange(num_steps) * dt + 1e-9, side="right") - 1
+    states = red[:, np.clip(index, 0, None)]
+    states[:, index < 0] = False
+    return states
+
+
+@dataclass(frozen=True, eq=False)
+class EgoAreas:
+    """Per row and step (B, T) bools of where the ego box is."""
+
+    multiple_lanes: np.ndarray
+    non_drivable: np.ndarray
+    oncoming: np.ndarray
+    centre_in_intersection: np.ndarray
+    rear_axle_in_intersection: np.ndarray
+
+
+def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> EgoAreas:
+    """Classify every ego box against the map (one vectorised STRtree query).
+
+    Args:
+        states: (B, T, 11); coords: (B, T, 5, 2) corners and centre.
+    """
+    batch, steps = states.shape[:2]
+    points = np.concatenate([coords, states[:, :, None, :2]], axis=2).reshape(-1, 6, 2)
+    # Box-level bounding-box candidates in numpy, then exact strict point-in-polygon
+    # tests (shapely contains_xy on prepared polygons) for the candidate pairs only.
+    low, high = points.min(axis=1), points.max(axis=1)  # (N, 2)
+    bounds = context.bounds
+    overlap = (
+        (low[:, None, 0] <= bounds[None, :, 2])
+        & (high[:, None, 0] >= bounds[None, :, 0])
+        & (low[:, None, 1] <= bounds[None, :, 3])
+        & (high[:, None, 1] >= bounds[None, :, 1])
+    )
+    pair_box, pair_polygon = np.nonzero(overlap)
+    box_index = np.repeat(pair_box, 6)
+    which = np.tile(np.arange(6), len(pair_box))
+    polygon_index = np.repeat(pair_polygon, 6)
+    xy = points[box_index, which]
+    inside = shapely.contains_xy(context.polygons[polygon_index], xy[:, 0], xy[:, 1])
+    box_index, which, polygon_index = box_index[inside], which[inside], polygon_index[inside]
+    num_polygons = len(context.is_lane)
+    num_boxes = batch * steps
+
+    corner = which < 4
+    lane_hits = corner & context.is_lane[polygon_index]
+    counts = np.bincount(
+        box_index[lane_hits] * num_polygons + polygon_index[lane_hits],
+        minlength=num_boxes * num_polygons,
+    ).reshape(num_boxes, num_polygons)
+    touched = (counts > 0).sum(axis=1) > 1
+    none_holds_all = np.all(counts != 4, axis=1)
+    multiple_lanes = touched & none_holds_all
+
+    drivable_hits = corner & context.is_drivable[polygon_index]
+    covered = np.zeros(num_boxes * 4, dtype=bool)
+    covered[box_index[drivable_hits] * 4 + which[drivable_hits]] = True
+    non_drivable = ~covered.reshape(num_boxes, 4).all(axis=1)
+
+    centre = which == CENTER
+    on_route = np.zeros(num_boxes, dtype=bool)
+    route_hits = centre & context.on_route[polygon_index]
+    on_route[box_index[route_hits]] = True
+
+    in_intersection = context.is_intersection[polygon_index]
+    centre_junction = np.zeros(num_boxes, dtype=bool)
+    centre_junction[box_index[centre & in_intersection]] = True
+    rear_junction = np.zeros(num_boxes, dtype=bool)
+    rear_junction[box_index[(which == 5) & in_intersection]] = True
+
+    shape = (batch, steps)
+    return EgoAreas(
+        multiple_lanes=multiple_lanes.reshape(shape),
+        non_drivable=non_drivable.reshape(shape),
+        oncoming=~on_route.reshape(shape),
+        centre_in_intersection=centre_junction.reshape(shape),
+        rear_axle_in_intersection=rear_junction.reshape(shape),
+    )
+
+
+def _segment_hits_quad(start: np.ndarray, end: np.ndarray, quad: np.ndarray) -> bool:
+    """Does the segment start-end (2,) touch or cross the convex quad (4, 2)?"""
+    segment = np.stack([start, end, end, start])  # a degenerate quad for the axis test
+    axes = [quad[1] - quad[0], quad[2] - quad[1], end - start]
+    for axis in axes:
+        normal = np.array([-axis[1], axis[0]])
+        if not np.any(normal):
+            continue
+        a, b = segment @ normal, quad @ normal
+        if a.max() < b.min() or b.max() < a.min():
+            return False
+    return True
+
+
+def no_at_fault_collision(
+    states: np.ndarray,
+    coords: np.ndarray,
+    tracks: Tracks,
+    areas: EgoAreas,
+    config: ScoringConfig,
+) -> np.ndarray:
+    """NC (B,) in {0, 0.5, 1}: first contacts typed and judged as NAVSIM does."""
+    batch, steps = states.shape[:2]
+    scores = np.ones(batch)
+    object_corners = tracks.corners[:, :steps]
+    rows, times, objects = candidate_pairs(
+        coords[:, :, :4], object_corners, tracks.valid[:, :steps]
+    )
+    ignored: list[set[int]] = [set() for _ in range(batch)]
+    speeds = np.hypot(states[..., State.VX], states[..., State.VY])
+    behind = np.deg2rad(config.agent_behind_angle_deg)
+    for row, time, obj in zip(rows.tolist(), times.tolist(), objects.tolist(), strict=True):
+        if obj in ignored[row]:
+            continue
+        if speeds[row, time] <= config.stopped_speed_threshold:
+            kind = STOPPED_EGO
+        elif tracks.is_static[obj] or tracks.first_speed[obj] <= config.stopped_speed_threshold:
+            kind = STOPPED_TRACK
+        elif bearing(states[row, time], tracks.pose[obj, time, :2]) > behind:
+            kind = ACTIVE_REAR
+        elif _segment_hits_quad(
+            coords[row, time, FRONT_LEFT], coords[row, time, FRONT_RIGHT], object_corners[obj, time]
+        ):
+            kind = ACTIVE_FRONT
+        else:
+            kind = ACTIVE_LATERAL
+        off_lane = areas.multiple_lanes[row, time] or areas.non_drivable[row, time]
+        if kind in (ACTIVE_FRONT, STOPPED_TRACK) or (kind == ACTIVE_LATERAL and off_lane):
+            value = (
+                config.agent_collision_score
+                if tracks.is_agent[obj]
+                else config.static_collision_score
+            )
+            scores[row] = min(scores[row], value)
+        else:
+            ignored[row].add(obj)
+    return scores
+
+
+def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:
+    """DAC (B,) in {0, 1}: 0 if any corner leaves the drivable area at any step."""
+    return (~areas.non_drivable.any(axis=1)).astype(np.float64)
+
+
+def driving_direction_compliance(
+    coords: np.ndarray, areas: EgoAreas, config: ScoringConfig
+) -> np.ndarray:
+    """DDC (B,) in {0, 0.5, 1} from the oncoming progress over any 1 s window."""
+    centre = coords[:, :, CENTER]
+    progress = np.zeros(centre.shape[:2])
+    progress[:, 1:] = np.linalg.norm(np.diff(centre, axis=1), axis=-1)
+    counted = areas.oncoming & ~areas.centre_in_intersection
+    progress[~counted] = 0.0
+    horizon = int(round(config.driving_direction_horizon / config.dt))
+    cumulative = np.concatenate([np.zeros((len(progress), 1)), np.cumsum(progress, axis=1)], 1)
+    steps = np.arange(progress.shape[1])
+    start = np.maximum(0, steps - horizon)
+    window = cumulative[:, steps + 1] - cumulative[:, start]  # sum over [t - horizon, t]
+    worst = window.max(axis=1)
+    return np.where(
+        worst < config.driving_direction_compliance_threshold,
+        1.0,
+        np.where(worst < config.driving_direction_violation_threshold, 0.5, 0.0),
+    )
+
+
+def traffic_light_compliance(
+    coords: np.ndarray, context: MapContext, red: np.ndarray
+) -> np.ndarray:
+    """TLC (B,) in {0, 1}: 0 if the ego box touches a red-light polygon while red.
+
+    Args:
+        coords: (B, T, 5, 2); red: (P, >=T) bool light states per step.
+    """
+    batch, steps = coords.shape[:2]
+    scores = np.ones(batch)
+    if len(context.light_polygons) == 0 or not red.any():
+        return scores
+    corners = coords[:, :, :4]
+    low, high = corners.min(axis=2), corners.max(axis=2)  # (B, T, 2)
+    bounds = context.light_bounds
+    overlap = (
+        (low[:, :, None, 0] <= bounds[None, None, :, 2])
+        & (high[:, :, None, 0] >= bounds[None, None, :, 0])
+        & (low[:, :, None, 1] <= bounds[None, None, :, 3])
+        & (high[:, :, None, 1] >= bounds[None, None, :, 1])
+        & red[None, :, :steps].transpose(0, 2, 1)
+    )
+    rows, times, lights = np.nonzero(overlap)
+    if len(rows) == 0:
+        return scores
+    boxes = shapely.polygons(corners[rows, times])
+    hit = shapely.intersects(boxes, context.light_polygons[lights])
+    scores[np.unique(rows[hit])] = 0.0
+    return scores
+
+
+def raw_progress(coords: np.ndarray, context: MapContext) -> np.ndarray:
+    """Progress (B,) [m] of the box centre along the route centerline, clipped at 0."""
+    centre = coords[:, [0, -1], CENTER]  # (B, 2, 2)
+    located = shapely.line_locate_point(context.centerline, shapely.points(centre))
+    return np.clip(located[:, 1] - located[:, 0], 0.0, None)
+
+
+def time_to_collision(
+    states: np.ndarray,
+    coords: np.ndarray,
+    tracks: Tracks,
+    areas: EgoAreas,
+    config: ScoringConfig,
+) -> np.ndarray:
+    """TTC (B,) in {0, 1}: boxes projected ahead at constant speed for 0 ... 0.9 s."""
+    batch, steps = states.shape[:2]
+    offsets = np.asarray(config.ttc_future_steps)
+    evaluated = steps - int(offsets.max())
+    scores = np.ones(batch)
+    if tracks.pose.shape[0] == 0 or evaluated <= 0:
+        return scores
+    speeds = np.hypot(states[..., State.VX], states[..., State.VY])
+    heading = states[..., State.HEADING]
+    velocity = np.stack([np.cos(heading) * speeds, np.sin(heading) * speeds], axis=-1)
+    moved = (
+        coords[:, :evaluated, None, :4]
+        + velocity[:, :evaluated, None, None, :] * (offsets * config.dt)[None, None, :, None, None]
+    )  # (B, E, K, 4, 2)
+    target = np.arange(evaluated)[:, None] + offsets[None, :]  # (E, K)
+    object_corners = tracks.corners[:, target]  # (A, E, K, 4, 2)
+    object_valid = tracks.valid[:, target]
+    num_offsets = len(offsets)
+    rows, flat, objects = candidate_pairs(
+        moved.reshape(batch, -1, 4, 2),
+        object_corners.reshape(len(tracks.ids), -1, 4, 2),
+        object_valid.reshape(len(tracks.ids), -1),
+    )
+    ahead = np.deg2rad(config.agent_ahead_angle_deg)
+    behind = np.deg2rad(config.agent_behind_angle_deg)
+    ignored: list[set[int]] = [set() for _ in range(batch)]
+    for row, index, obj in zip(rows.tolist(), flat.tolist(), objects.tolist(), strict=True):
+        time, which = divmod(index, num_offsets)
+        if obj in ignored[row] or speeds[row, time] < config.ttc_stopped_speed_threshold:
+            continue
+        angle = bearing(states[row, time], tracks.pose[obj, time + offsets[which], :2])
+        risky_area = (
+            areas.multiple_lanes[row, time]
+            or areas.non_drivable[row, time]
+            or areas.rear_axle_in_intersection[row, time]
+        )
+        if angle < ahead or (risky_area and not angle > behind):
+            scores[row] = 0.0
+        else:
+            ignored[row].add(obj)
+    return scores
+
+
+def lane_keeping(coords: np.ndarray, context: MapContext, areas: EgoAreas,
+                 config: ScoringConfig) -> np.ndarray:
+    """LK (B,) in {0, 1}: 0 after 2 s (20 steps) in a row > 0.5 m off the centerline.
+
+    Steps with the box centre inside an intersection are skipped without resetting
+    the count.
+    """
+    centre = coords[:, :, CENTER]
+    distance = shapely.distance(context.centerline, shapely.points(centre))
+    exceeds = distance > config.lane_keeping_deviation_limit
+    required = int(np.ceil(config.lane_keeping_horizon_window / config.dt - 1e-9))
+    scores = np.ones(len(coords))
+    for row in range(len(coords)):
+        run = 0
+        for step in np.nonzero(~areas.centre_in_intersection[row])[0]:
+            run = run + 1 if exceeds[row, step] else 0
+            if run >= required:
+                scores[row] = 0.0
+                break
+    return scores
+
+
+@dataclass(frozen=True)
+class RowMetrics:
+    """Sub-metrics per row before EP normalisation (each (B,))."""
+
+    nc: np.ndarray
+    dac: np.ndarray
+    ddc: np.ndarray
+    tlc: np.ndarray
+    progress: np.ndarray
+    ttc: np.ndarray
+    lk: np.ndarray
+    hc: np.ndarray
+
+    @property
+    def multiplier(self) -> np.ndarray:
+        """NC x DAC x DDC x TLC (B,)."""
+        return self.nc * self.dac * self.ddc * self.tlc
+
+
+def evaluate_rows(
+    states: np.ndarray,
+    context: MapContext,
+    tracks: Tracks,
+    red: np.ndarray,
+    history: np.ndarray | None,
+    config: ScoringConfig,
+    timings: dict[str, float] | None = None,
+) -> RowMetrics:
+    """All per-row sub-metrics of simulated states (B, T, 11).
+
+    ``tracks`` and ``red`` must cover the T steps; ``history`` (H, 11) are the logged
+    states before t = 0 used by HC. ``timings`` (optional) accumulates seconds per stage.
+    """
+
+    def tick(name: str, start: float) -> float:
+        now = perf_counter()
+        if timings is not None:
+            timings[name] = timings.get(name, 0.0) + now - start
+        return now
+
+    start = perf_counter()
+    coords = ego_coords(states, config.vehicle)
+    areas = ego_areas(states, coords, context)
+    start = tick("map_areas", start)
+    nc = no_at_fault_collision(states, coords, tracks, areas, config)
+    start = tick("nc", start)
+    dac = drivable_area_compliance(areas)
+    ddc = driving_direction_compliance(coords, areas, config)
+    start = tick("dac_ddc", start)
+    tlc = traffic_light_compliance(coords, context, red)
+    start = tick("tlc", start)
+    progress = raw_progress(coords, context)
+    start = tick("ep", start)
+    ttc = time_to_collision(states, coords, tracks, areas, config)
+    start = tick("ttc", start)
+    lk = lane_keeping(coords, context, areas, config)
+    start = tick("lk", start)
+    hc = history_comfort(states, history, config)
+    tick("hc", start)
+    return RowMetrics(nc=nc, dac=dac, ddc=ddc, tlc=tlc, progress=progress, ttc=ttc, lk=lk, hc=hc)
+
+
+def ego_progress(progress: np.ndarray, multiplier: np.ndarray, config: ScoringConfig) -> np.ndarray:
+    """EP (B,) of rows scored together: progress x multiplier over the best such product.
+
+    When the best is within ``progress_distance_threshold`` (5 m) every row gets 1,
+    except rows whose multiplier is 0.
+    """
+    weighted = progress * multiplier
+    best = weighted.max()
+    if best > config.progress_distance_threshold:
+        return np.clip(weighted / best, 0.0, 1.0)
+    return np.where(multiplier == 0.0, 0.0, 1.0)
+
+
+__all__ = [
+    "EgoAreas",
+    "MapContext",
+    "RowMetrics",
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "ego_areas",
+    "ego_progress",
+    "evaluate_rows",
+    "lane_keeping",
+    "no_at_fault_collision",
+    "prepare_map",
+    "raw_progress",
+    "red_light_states",
+    "time_to_collision",
+    "traffic_light_compliance",
+]

@@ -1,0 +1,317 @@
+"""PDM-Closed: the EP normaliser's reference planner, also usable as a planner baseline.
+
+15 proposals (the route centerline and +-1 m lateral offsets, times 5 IDM target
+speeds), objects forecast at constant velocity, each proposal simulated with the LQR
+tracker and scored with the EPDMS sub-metrics except EC; the best one wins.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from eval.scoring.config import ScoringConfig
+from eval.scoring.geometry import Tracks, constant_velocity_tracks, ego_coords, quads_intersect
+from eval.scoring.metrics import MapContext, ego_progress, evaluate_rows
+from eval.scoring.simulation import State, absolute_to_relative, simulate, wrap_angle
+
+
+@dataclass(frozen=True, eq=False)
+class Path:
+    """A polyline resampled by arc length: points (M, 2), headings (M,), stations (M,) [m]."""
+
+    points: np.ndarray
+    headings: np.ndarray
+    stations: np.ndarray
+
+    def interpolate(self, station: np.ndarray, offset: float | np.ndarray = 0.0) -> np.ndarray:
+        """Poses (..., 3) at ``station`` [m], shifted ``offset`` [m] to the left."""
+        station = np.clip(station, self.stations[0], self.stations[-1])
+        x = np.interp(station, self.stations, self.points[:, 0])
+        y = np.interp(station, self.stations, self.points[:, 1])
+        unwrapped = np.unwrap(self.headings)
+        heading = np.interp(station, self.stations, unwrapped)
+        x = x - np.sin(heading) * offset
+        y = y + np.cos(heading) * offset
+        return np.stack([x, y, wrap_angle(heading)], axis=-1)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Station [m], signed lateral offset [m] (left +) and tangent heading of points (N, 2)."""
+        start, end = self.points[:-1], self.points[1:]
+        seg = end - start
+        seg_len2 = np.maximum(np.sum(seg**2, axis=1), 1e-12)
+        rel = points[:, None, :] - start[None]
+        frac = np.clip(np.sum(rel * seg[None], axis=-1) / seg_len2, 0.0, 1.0)
+        nearest = start[None] + frac[..., None] * seg[None]
+        dist2 = np.sum((points[:, None, :] - nearest) ** 2, axis=-1)
+        best = np.argmin(dist2, axis=1)
+        rows = np.arange(len(points))
+        station = self.stations[best] + frac[rows, best] * np.sqrt(seg_len2[best])
+        cross = seg[best, 0] * rel[rows, best, 1] - seg[best, 1] * rel[rows, best, 0]
+        lateral = np.sign(cross) * np.sqrt(dist2[rows, best])
+        return station, lateral, np.arctan2(seg[best, 1], seg[best, 0])
+
+
+def make_path(polyline: np.ndarray, resolution: float) -> Path:
+    """Resample a polyline (M, 2) every ``resolution`` metres."""
+    line = shapely.LineString(polyline)
+    stations = np.arange(0.0, line.length, resolution)
+    stations = np.append(stations, line.length)
+    points = shapely.get_coordinates(shapely.line_interpolate_point(line, stations))
+    delta = np.diff(points, axis=0)
+    headings = np.arctan2(delta[:, 1], delta[:, 0])
+    headings = np.append(headings, headings[-1])
+    return Path(points=points, headings=headings, stations=stations)
+
+
+@dataclass(frozen=True, eq=False)
+class PdmClosedResult:
+    """PDM-Closed's proposals and choice.
+
+    Attributes:
+        proposals: (15, S, 3) world-frame reference poses at dt (S = 51 for 5 s).
+        states: (15, S, 11) simulated states.
+        scores: (15,) internal score (EPDMS without EC).
+        best: index of the selected proposal.
+    """
+
+    proposals: np.ndarray
+    states: np.ndarray
+    scores: np.ndarray
+    best: int
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """(S, 3) the selected proposal's world-frame poses."""
+        return self.proposals[self.best]
+
+
+def _leading_obstacles(
+    path: Path,
+    tracks: Tracks,
+    red_polygons: list,
+    offsets: np.ndarray,
+    config: ScoringConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Obstacles along each lateral path over time.
+
+    Returns:
+        rear station (S, A') [m] of each obstacle's rear edge, its along-path speed
+        (S, A') [m/s], and on_path (O, S, A') bool per lateral offset.
+    """
+    steps = tracks.pose.shape[1]
+    half_width = 0.5 * config.vehicle.width
+    num = tracks.pose.shape[0]
+    station = np.zeros((steps, 0))
+    speed = np.zeros((steps, 0))
+    on_path = np.zeros((len(offsets), steps, 0), dtype=bool)
+    if num:
+        centres = tracks.pose[..., :2].reshape(-1, 2)
+        s, d, tangent = path.project(centres)
+        s, d, tangent = (v.reshape(num, steps).T for v in (s, d, tangent))  # (S, A)
+        relative = tracks.pose[..., 2].T - tangent
+        length, width = tracks.size[:, 0], tracks.size[:, 1]
+        half_long = 0.5 * (np.abs(length * np.cos(relative)) + np.abs(width * np.sin(relative)))
+        half_lat = 0.5 * (np.abs(length * np.sin(relative)) + np.abs(width * np.cos(relative)))
+        velocity = tracks.velocity.transpose(1, 0, 2)
+        along = velocity[..., 0] * np.cos(tangent) + velocity[..., 1] * np.sin(tangent)
+        station = s - half_long
+        speed = np.maximum(along, 0.0)
+        lateral_gap = np.abs(d[None] - offsets[:, None, None]) - half_lat[None]
+        on_path = (lateral_gap <= half_width) & tracks.valid.T[None]
+    if red_polygons:
+        vertices = [shapely.get_coordinates(p.exterior) for p in red_polygons]
+        entry = np.array([path.project(v)[0].min() for v in vertices])
+        station = np.concatenate([station, np.broadcast_to(entry, (steps, len(entry)))], axis=1)
+        speed = np.concatenate([speed, np.zeros((steps, len(entry)))], axis=1)
+        on_path = np.concatenate(
+            [on_path, np.ones((len(offsets), steps, len(entry)), dtype=bool)], axis=2
+        )
+    return station, speed, on_path
+
+
+def idm_stations(
+    path: Path,
+    start_state: np.ndarray,
+    tracks: Tracks,
+    red_polygons: list,
+    speed_limit: float,
+    config: ScoringConfig,
+) -> np.ndarray:
+    """Roll out the 15 IDM policies along the lateral paths: stations (15, S) [m]."""
+    offsets = np.asarray(config.pdm_lateral_offsets)
+    fractions = np.asarray(config.pdm_speed_fractions)
+    steps = int(round(config.pdm_horizon / config.dt)) + 1
+    path_index = np.repeat(np.arange(len(offsets)), len(fractions))
+    target = np.tile(fractions, len(offsets)) * speed_limit
+    obstacle_station, obstacle_speed, on_path = _leading_obstacles(
+        path, tracks, red_polygons, offsets, config
+    )
+    s0 = path.project(start_state[None, :2])[0][0]
+    station = np.full(len(target), s0)
+    speed = np.full(len(target), max(float(start_state[State.VX]), 0.0))
+    out = np.zeros((len(target), steps))
+    out[:, 0] = station
+    sqrt_ab = 2.0 * np.sqrt(config.idm_accel_max * config.idm_decel_max)
+    front = config.vehicle.front_length
+    for step in range(1, steps):
+        time = step - 1
+        gap = obstacle_station[time][None, :] - station[:, None] - front  # (15, A')
+        ahead = on_path[path_index, time] & (obstacle_station[time][None, :] > station[:, None])
+        gap = np.where(ahead, gap, np.inf)
+        if gap.shape[1]:
+            nearest = np.argmin(gap, axis=1)
+            lead_gap = gap[np.arange(len(target)), nearest]
+            lead_speed = obstacle_speed[time][nearest]
+        else:
+            lead_gap = np.full(len(target), np.inf)
+            lead_speed = np.zeros(len(target))
+        s_star = (
+            config.idm_min_gap
+            + speed * config.idm_headway
+            + speed * (speed - lead_speed) / sqrt_ab
+        )
+        interaction = np.where(
+            np.isfinite(lead_gap), (s_star / np.maximum(lead_gap, config.idm_min_gap)) ** 2, 0.0
+        )
+        accel = config.idm_accel_max * (
+            1.0 - (speed / np.maximum(target, 1e-6)) ** config.idm_exponent - interaction
+        )
+        accel = np.clip(accel, -config.idm_decel_max, config.idm_accel_max)
+        station = station + speed * config.dt
+        speed = np.maximum(speed + accel * config.dt, 0.0)
+        out[:, step] = station
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PdmProposals:
+    """PDM-Closed's proposals before simulation.
+
+    Attributes:
+        poses: (15, S, 3) world-frame reference poses at dt, [:, 0] the ego pose.
+        forecast: the objects forecast at constant velocity over the S steps.
+        red: (P, S) bool red-light states PDM-Closed reacts to (held from t = 0).
+    """
+
+    poses: np.ndarray
+    forecast: Tracks
+    red: np.ndarray
+
+
+def pdm_closed_proposals(
+    start_state: np.ndarray,
+    route_centerline: np.ndarray,
+    speed_limit: float,
+    context: MapContext,
+    tracks: Tracks,
+    red_now: np.ndarray,
+    config: ScoringConfig,
+) -> PdmProposals:
+    """Build the 15 proposals from the current state.
+
+    Args:
+        start_state: (11,) current ego state.
+        route_centerline: (M, 2) world polyline.
+        speed_limit: [m/s]; NaN or <= 0 -> ``pdm_fallback_speed_limit``.
+        context: prepared map.
+        tracks: objects on the scoring grid (only their state at t = 0 is used).
+        red_now: (P,) bool, red lights at t = 0 (held over the horizon).
+    """
+    if not np.isfinite(speed_limit) or speed_limit <= 0:
+        speed_limit = config.pdm_fallback_speed_limit
+    steps = int(round(config.pdm_horizon / config.dt)) + 1
+    forecast = constant_velocity_tracks(tracks, steps, config.dt)
+    # Objects already touching the ego at t = 0 are ignored (PDM's collided tracks).
+    ego_box = ego_coords(start_state, config.vehicle)[:4]
+    if forecast.pose.shape[0]:
+        touching = quads_intersect(ego_box[None], forecast.corners[:, 0])
+        forecast = _subset(forecast, ~touching)
+    # Red lights the ego is already inside are ignored too.
+    ego_polygon = shapely.Polygon(ego_box)
+    keep_light = np.array(
+        [
+            bool(red) and not ego_polygon.within(polygon)
+            for polygon, red in zip(context.light_polygons, red_now, strict=True)
+        ],
+        dtype=bool,
+    )
+    red_polygons = list(np.asarray(context.light_polygons, dtype=object)[keep_light])
+    path = make_path(route_centerline, config.pdm_path_resolution)
+    stations = idm_stations(path, start_state, forecast, red_polygons, speed_limit, config)
+    offsets = np.repeat(np.asarray(config.pdm_lateral_offsets), len(config.pdm_speed_fractions))
+    poses = path.interpolate(stations, offsets[:, None])
+    poses[:, 0] = start_state[[State.X, State.Y, State.HEADING]]
+    red_steps = np.repeat(keep_light[:, None], steps, axis=1)
+    return PdmProposals(poses=poses, forecast=forecast, red=red_steps)
+
+
+def select_proposal(
+    proposals: PdmProposals,
+    states: np.ndarray,
+    history: np.ndarray | None,
+    context: MapContext,
+    config: ScoringConfig,
+) -> PdmClosedResult:
+    """Score the simulated proposals (15, S, 11) (EPDMS without EC) and pick the best."""
+    rows = evaluate_rows(states, context, proposals.forecast, proposals.red, history, config)
+    ep = ego_progress(rows.progress, rows.multiplier, config)
+    weights = (
+        config.progress_weight,
+        config.ttc_weight,
+        config.lane_keeping_weight,
+        config.history_comfort_weight,
+    )
+    weighted = (
+        weights[0] * ep + weights[1] * rows.ttc + weights[2] * rows.lk + weights[3] * rows.hc
+    ) / sum(weights)
+    scores = rows.multiplier * weighted
+    return PdmClosedResult(
+        proposals=proposals.poses, states=states, scores=scores, best=int(np.argmax(scores))
+    )
+
+
+def pdm_closed(
+    start_state: np.ndarray,
+    history: np.ndarray | None,
+    route_centerline: np.ndarray,
+    speed_limit: float,
+    context: MapContext,
+    tracks: Tracks,
+    red_now: np.ndarray,
+    config: ScoringConfig,
+) -> PdmClosedResult:
+    """Run PDM-Closed from the current state (proposals, simulation, selection).
+
+    ``history`` (H, 11) are the logged states before t = 0 used by HC; the other
+    arguments as in ``pdm_closed_proposals``.
+    """
+    proposals = pdm_closed_proposals(
+        start_state, route_centerline, speed_limit, context, tracks, red_now, config
+    )
+    starts = np.broadcast_to(start_state, (len(proposals.poses), len(start_state)))
+    states = simulate(starts, [proposals.poses], config)[0]
+    return select_proposal(proposals, states, history, context, config)
+
+
+def _subset(tracks: Tracks, keep: np.ndarray) -> Tracks:
+    return Tracks(
+        ids=tuple(i for i, k in zip(tracks.ids, keep, strict=True) if k),
+        pose=tracks.pose[keep],
+        size=tracks.size[keep],
+        velocity=tracks.velocity[keep],
+        valid=tracks.valid[keep],
+        is_agent=tracks.is_agent[keep],
+        is_static=tracks.is_static[keep],
+        first_speed=tracks.first_speed[keep],
+    )
+
+
+def trajectory_to_plan(
+    start_state: np.ndarray, trajectory: np.ndarray, config: ScoringConfig
+) -> np.ndarray:
+    """World poses at dt (S, 3) -> a planner output (8, 3) at 0.5 ... 4.0 s in the ego frame."""
+    index = np.round(np.asarray(config.plan_times) / config.dt).astype(int)
+    return absolute_to_relative(start_state[[State.X, State.Y, State.HEADING]], trajectory[index])

@@ -1,0 +1,405 @@
+"""From planned poses to simulated ego states: 0.1 s reference, LQR tracker, kinematic bicycle.
+
+A re-implementation of NAVSIM's batched PDM simulator (``BatchLQRTracker`` +
+``BatchKinematicBicycleModel``), batched over proposals with numpy.
+
+State arrays have shape (..., 11) indexed by ``State``: rear-axle pose in the world frame,
+rear-axle velocity/acceleration in the ego frame, steering, yaw rate and yaw acceleration.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+from functools import lru_cache
+
+import numpy as np
+
+from eval.scoring.config import ScoringConfig
+from eval.scoring.inputs import EgoHistory
+
+
+class State(IntEnum):
+    """Column of an ego state array."""
+
+    X = 0
+    Y = 1
+    HEADING = 2
+    VX = 3  # rear axle, ego frame [m/s]
+    VY = 4
+    AX = 5  # rear axle, ego frame [m/s^2]
+    AY = 6
+    STEER = 7  # [rad]
+    STEER_RATE = 8  # [rad/s]
+    YAW_RATE = 9  # [rad/s]
+    YAW_ACCEL = 10  # [rad/s^2]
+
+
+NUM_STATE = len(State)
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Wrap angles [rad] to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def relative_to_absolute(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Poses in the frame of ``origin`` -> world frame.
+
+    Args:
+        origin: (3,) x, y [m], heading [rad] of the frame in the world.
+        poses: (..., 3) poses in that frame.
+    Returns:
+        (..., 3) world-frame poses, headings wrapped to [-pi, pi).
+    """
+    cos, sin = np.cos(origin[2]), np.sin(origin[2])
+    x = origin[0] + cos * poses[..., 0] - sin * poses[..., 1]
+    y = origin[1] + sin * poses[..., 0] + cos * poses[..., 1]
+    return np.stack([x, y, wrap_angle(poses[..., 2] + origin[2])], axis=-1)
+
+
+def absolute_to_relative(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """World-frame poses (..., 3) -> the frame of ``origin`` (3,)."""
+    cos, sin = np.cos(origin[2]), np.sin(origin[2])
+    dx, dy = poses[..., 0] - origin[0], poses[..., 1] - origin[1]
+    return np.stack(
+        [cos * dx + sin * dy, -sin * dx + cos * dy, wrap_angle(poses[..., 2] - origin[2])], axis=-1
+    )
+
+
+def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Linear interpolation of poses in time, headings unwrapped first.
+
+    Args:
+        times: (N,) strictly increasing [s].
+        poses: (B, N, 3) world-frame poses.
+        query: (M,) times [s], clipped to [times[0], times[-1]].
+    Returns:
+        (B, M, 3), headings wrapped to [-pi, pi).
+    """
+    query = np.clip(query, times[0], times[-1])
+    index = np.clip(np.searchsorted(times, query, side="right") - 1, 0, len(times) - 2)
+    frac = (query - times[index]) / (times[index + 1] - times[index])
+    heading = np.unwrap(poses[..., 2], axis=-1)
+    values = np.concatenate([poses[..., :2], heading[..., None]], axis=-1)
+    low, high = values[:, index], values[:, index + 1]
+    out = low + frac[None, :, None] * (high - low)
+    out[..., 2] = wrap_angle(out[..., 2])
+    return out
+
+
+def initial_state(ego: EgoHistory, time: float = 0.0) -> np.ndarray:
+    """The ego state array (11,) at ``time`` [s] interpolated from the logged history.
+
+    Pose interpolated with unwrapped heading, other fields linearly (as nuPlan's
+    ``InterpolatedTrajectory``); yaw acceleration is the yaw rate's finite difference.
+    """
+    times = np.asarray(ego.times, dtype=np.float64)
+    pose = interpolate_poses(times, np.asarray(ego.pose, np.float64)[None], np.array([time]))[0, 0]
+    linear = np.concatenate(
+        [
+            np.asarray(ego.velocity, np.float64),
+            np.asarray(ego.acceleration, np.float64),
+            np.asarray(ego.steering_angle, np.float64)[:, None],
+            np.asarray(ego.yaw_rate, np.float64)[:, None],
+        ],
+        axis=-1,
+    )
+    values = np.array([np.interp(time, times, column) for column in linear.T])
+    state = np.zeros(NUM_STATE)
+    state[[State.X, State.Y, State.HEADING]] = pose
+    state[[State.VX, State.VY]] = values[0:2]
+    state[[State.AX, State.AY]] = values[2:4]
+    state[State.STEER] = values[4]
+    state[State.YAW_RATE] = values[5]
+    if len(times) > 1:
+        state[State.YAW_ACCEL] = np.interp(
+            time, times[1:], np.diff(np.asarray(ego.yaw_rate, np.float64)) / np.diff(times)
+        )
+    return state
+
+
+def plan_to_reference(
+    start: np.ndarray, plans: np.ndarray, plan_times: np.ndarray, dt: float, num_steps: int
+) -> np.ndarray:
+    """Planned poses in the ego frame -> world-frame reference poses at ``dt``.
+
+    Args:
+        start: (3,) current rear-axle pose, world frame.
+        plans: (B, N, 3) planned rear-axle poses in the ego frame at ``plan_times``.
+        plan_times: (N,) times [s] of the poses (> 0).
+        dt: reference step [s].
+        num_steps: number of reference states (t = 0 ... (num_steps - 1) dt).
+    Returns:
+        (B, num_steps, 3) with the current pose prepended at t = 0.
+    """
+    absolute = relative_to_absolute(start, plans)
+    poses = np.concatenate([np.broadcast_to(start, (len(plans), 1, 3)), absolute], axis=1)
+    times = np.concatenate([[0.0], plan_times])
+    return interpolate_poses(times, poses, np.arange(num_steps) * dt)
+
+
+@lru_cache(maxsize=8)
+def _velocity_fit_matrix(num: int, dt: float, jerk_penalty: float) -> np.ndarray:
+    """(num, num) matrix mapping longitudinal displacements to [v0, a0 .. a_{num-2}]."""
+    design = np.tri(num, dtype=np.float64)
+    design[:, 0] = dt
+    design[:, 1:] *= dt**2
+    difference = np.zeros((num - 2, num))
+    rows = np.arange(num - 2)
+    difference[rows, rows + 1] = -1.0
+    difference[rows, rows + 2] = 1.0
+    return np.linalg.pinv(design.T @ design + jerk_penalty * difference.T @ difference) @ design.T
+
+
+def fit_profiles(poses: np.ndarray, config: ScoringConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and curvature profiles of reference poses by regularised least squares.
+
+    nuPlan's ``get_velocity_curvature_profiles_with_derivatives_from_poses``: a velocity
+    profile with a jerk penalty, then a curvature profile with a curvature-rate penalty.
+
+    Args:
+        poses: (B, N, 3) reference poses at ``config.dt``.
+    Returns:
+        velocity (B, N-1) [m/s] and curvature (B, N-1) [1/m].
+    """
+    dt = config.dt
+    displacement = np.diff(poses[..., :2], axis=1)
+    heading = poses[:, :-1, 2]
+    longitudinal = displacement[..., 0] * np.cos(heading) + displacement[..., 1] * np.sin(heading)
+    num = longitudinal.shape[1]
+    solution = longitudinal @ _velocity_fit_matrix(num, dt, config.jerk_penalty).T
+    velocity = solution[:, :1] + np.concatenate(
+        [np.zeros((len(poses), 1)), np.cumsum(solution[:, 1:] * dt, axis=1)], axis=1
+    )
+
+    heading_step = wrap_angle(np.diff(poses[..., 2], axis=1))
+    design = np.broadcast_to(np.tri(num, dtype=np.float64), (len(poses), num, num)).copy()
+    design[:, :, 0] = velocity * dt
+    design[:, :, 1:] *= (velocity * dt**2)[:, :, None]
+    penalty = config.curvature_rate_penalty * np.eye(num)
+    penalty[0, 0] = config.initial_curvature_penalty
+    transposed = design.transpose(0, 2, 1)
+    # The regularised normal matrix is symmetric positive definite: solve == pinv here.
+    coefficients = np.linalg.solve(
+        transposed @ design + penalty, (transposed @ heading_step[:, :, None])
+    )[:, :, 0]
+    curvature = coefficients[:, :1] + np.concatenate(
+        [np.zeros((len(poses), 1)), np.cumsum(coefficients[:, 1:] * dt, axis=1)], axis=1
+    )
+    return velocity, curvature
+
+
+@lru_cache(maxsize=8)
+def _horizon_sums(horizon: int) -> tuple[np.ndarray, tuple[float, ...]]:
+    """Weights and constants of the closed-form lateral LQR over ``horizon`` steps.
+
+    Along the horizon the speed is v_k = v + alpha k dt, a_k = v_k dt, b_k = a_k / L and
+    the heading's affine term is c_k = -a_k kappa_k. The product of the step matrices
+    M_k = I + a_k E01 + b_k E12 is unipotent, so every entry of the accumulated system
+    is a polynomial in (v, alpha) with these constant sums (and curvature dot products).
+    """
+    k = np.arange(horizon, dtype=np.float64)
+    before_1 = np.cumsum(k) - k  # sum_{j<k} j
+    before_2 = np.cumsum(k**2) - k**2  # sum_{j<k} j^2
+    after_1 = k.sum() - np.cumsum(k)  # sum_{j>k} j
+    count_after = horizon - 1 - k  # number of j > k
+    weights = np.stack([np.ones(horizon), k, count_after, after_1 + k * count_after, k * after_1])
+    sums = (
+        k.sum(),  # S1
+        (k**2).sum(),  # S2
+        (k * (k - 1) / 2).sum(),  # sum_k k(k-1)/2
+        (k**2 * (k - 1) / 2).sum(),  # sum_k k^2 (k-1)/2
+        before_1.sum(),
+        (k * before_1).sum() + before_2.sum(),
+        (k * before_2).sum(),
+    )
+    return weights, sums
+
+
+def _track(
+    states: np.ndarray,
+    target_xy: np.ndarray,
+    target_cos_sin_heading: np.ndarray,
+    reference_velocity: np.ndarray,
+    curvature_dots: np.ndarray,
+    config: ScoringConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One LQR step for a batch (``batch_lqr.py`` with the horizon product in closed form).
+
+    Args:
+        states: (B, 11) current states.
+        target_xy: (B, 2) reference position at the current step.
+        target_cos_sin_heading: (B, 3) cos, sin and heading of the reference pose.
+        reference_velocity: (B,) profile velocity ``tracking_horizon`` steps ahead.
+        curvature_dots: (B, 5) the horizon's curvature window dotted with
+            ``_horizon_sums`` weights.
+    Returns:
+        acceleration (B,) [m/s^2] and steering-rate (B,) [rad/s] commands.
+    """
+    dt, horizon = config.dt, config.tracking_horizon
+    wheel_base = config.vehicle.wheel_base
+    _, (s1, s2, half_1, half_2, t1, t12, t2) = _horizon_sums(horizon)
+    dx = states[:, State.X] - target_xy[:, 0]
+    dy = states[:, State.Y] - target_xy[:, 1]
+    cos, sin = target_cos_sin_heading[:, 0], target_cos_sin_heading[:, 1]
+    lateral_error = -dx * sin + dy * cos
+    heading_error = wrap_angle(states[:, State.HEADING] - target_cos_sin_heading[:, 2])
+    steer = states[:, State.STEER]
+    v = states[:, State.VX]
+
+    stop = (reference_velocity <= config.stopping_velocity) & (v <= config.stopping_velocity)
+    gain_b = horizon * dt  # velocity after the horizon = v + (H dt) a
+    accel = -(gain_b * config.q_longitudinal * (v - reference_velocity)) / (
+        gain_b * config.q_longitudinal * gain_b + config.r_longitudinal
+    )
+    alpha = np.where(stop, -config.stopping_proportional_gain * (v - reference_velocity), accel)
+
+    ad = alpha * dt
+    sum_a = dt * (horizon * v + ad * s1)
+    sum_b = sum_a / wheel_base
+    sum_kb = dt / wheel_base * (v * s1 + ad * s2)
+    sum_a_bbefore = dt**2 / wheel_base * (v * v * s1 + v * ad * (half_1 + s2) + ad * ad * half_2)
+    sum_a_kbbefore = dt**2 / wheel_base * (v * v * t1 + v * ad * t12 + ad * ad * t2)
+    k_one, k_j, k_n, k_mjn, k_jm = curvature_dots.T
+    sum_c = -dt * (v * k_one + ad * k_j)
+    sum_a_cbefore = -(dt**2) * (v * v * k_n + v * ad * k_mjn + ad * ad * k_jm)
+
+    error_lateral = lateral_error + heading_error * sum_a + steer * sum_a_bbefore + sum_a_cbefore
+    error_heading = wrap_angle(heading_error + steer * sum_b + sum_c)
+    error_steer = wrap_angle(steer)
+    gain_lateral = dt * sum_a_kbbefore
+    gain_heading = dt * sum_kb
+    gain_steer = horizon * dt
+    q0, q1, q2 = config.q_lateral
+    numerator = (
+        gain_lateral * q0 * error_lateral
+        + gain_heading * q1 * error_heading
+        + gain_steer * q2 * error_steer
+    )
+    denominator = q0 * gain_lateral**2 + q1 * gain_heading**2 + q2 * gain_steer**2
+    steering_rate = np.where(stop, 0.0, -numerator / (denominator + config.r_lateral))
+    return alpha, steering_rate
+
+
+def _propagate(
+    states: np.ndarray, accel_cmd: np.ndarray, steer_rate_cmd: np.ndarray, config: ScoringConfig
+) -> np.ndarray:
+    """Kinematic bicycle step with first-order actuator lags: (B, 11) -> (B, 11)."""
+    dt = config.dt
+    accel = states[:, State.AX] + dt / (dt + config.accel_time_constant) * (
+        accel_cmd - states[:, State.AX]
+    )
+    old_steer = states[:, State.STEER]
+    steer = old_steer + dt / (dt + config.steering_time_constant) * (dt * steer_rate_cmd)
+    steer_rate = (steer - old_steer) / dt
+
+    velocity, heading = states[:, State.VX], states[:, State.HEADING]
+    out = np.zeros_like(states)
+    out[:, State.X] = states[:, State.X] + dt * velocity * np.cos(heading)
+    out[:, State.Y] = states[:, State.Y] + dt * velocity * np.sin(heading)
+    # Position and heading advance with the old speed and steering (NAVSIM's order).
+    out[:, State.HEADING] = wrap_angle(
+        heading + dt * velocity * np.tan(old_steer) / config.vehicle.wheel_base
+    )
+    out[:, State.VX] = velocity + dt * accel
+    out[:, State.STEER] = np.clip(
+        old_steer + dt * steer_rate, -config.max_steering_angle, config.max_steering_angle
+    )
+    out[:, State.YAW_RATE] = (
+        out[:, State.VX] * np.tan(out[:, State.STEER]) / config.vehicle.wheel_base
+    )
+    out[:, State.YAW_ACCEL] = (out[:, State.YAW_RATE] - states[:, State.YAW_RATE]) / dt
+    out[:, State.AX] = accel
+    out[:, State.STEER_RATE] = steer_rate
+    return out
+
+
+def simulate(
+    starts: np.ndarray, references: list[np.ndarray], config: ScoringConfig
+) -> list[np.ndarray]:
+    """Track groups of reference poses with the LQR controller and the kinematic bicycle.
+
+    All groups run in one batched loop (groups may differ in length, e.g. 4 s plans and
+    5 s PDM-Closed proposals); each group's profiles are fitted on its own poses.
+
+    Args:
+        starts: (B_total, 11) initial states, one per row of the concatenated groups.
+        references: groups of world-frame reference poses, each (B_g, T_g, 3) at
+            ``config.dt`` with [:, 0] at the current time, T_g >= 3.
+    Returns:
+        simulated states per group, each (B_g, T_g, 11), [:, 0] == its starts.
+    """
+    lengths = np.concatenate([np.full(len(r), r.shape[1]) for r in references])
+    if len(starts) != len(lengths):
+        raise ValueError(f"{len(starts)} start states for {len(lengths)} reference rows")
+    steps = int(lengths.max())
+    batch = len(lengths)
+    poses = np.zeros((batch, steps, 3))
+    velocity_profile = np.zeros((batch, steps - 1))
+    curvature_profile = np.zeros((batch, steps - 1))
+    row = 0
+    for group in references:
+        size, length = group.shape[:2]
+        velocity, curvature = fit_profiles(group, config)
+        rows = slice(row, row + size)
+        poses[rows, :length] = group
+        poses[rows, length:] = group[:, -1:]
+        velocity_profile[rows, : length - 1] = velocity
+        curvature_profile[rows, : length - 1] = curvature
+        row += size
+
+    horizon = config.tracking_horizon
+    weights, _ = _horizon_sums(horizon)
+    # Everything that does not depend on the simulated state, for all steps at once.
+    step_index = np.arange(steps - 1)[:, None]
+    reference_index = np.minimum(step_index + horizon, (lengths - 2)[None, :])  # (S, B)
+    window = np.minimum(
+        step_index[:, :, None] + np.arange(horizon)[None, None, :], reference_index[:, :, None]
+    )  # (S, B, H)
+    rows = np.arange(batch)[None, :]
+    reference_velocity = velocity_profile[rows, reference_index]  # (S, B)
+    curvature_dots = curvature_profile[rows[:, :, None], window] @ weights.T  # (S, B, 5)
+    heading = poses[:, :, 2]
+    targets = np.stack([np.cos(heading), np.sin(heading), heading], axis=-1)
+
+    out = np.zeros((batch, steps, NUM_STATE))
+    out[:, 0] = starts
+    for step in range(steps - 1):
+        accel, steer_rate = _track(
+            out[:, step],
+            poses[:, step, :2],
+            targets[:, step],
+            reference_velocity[step],
+            curvature_dots[step],
+            config,
+        )
+        out[:, step + 1] = _propagate(out[:, step], accel, steer_rate, config)
+
+    results, row = [], 0
+    for group in references:
+        size, length = group.shape[:2]
+        results.append(out[row : row + size, :length])
+        row += size
+    return results
+
+
+def simulate_plans(
+    start: np.ndarray, plans: np.ndarray, config: ScoringConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Planner outputs -> simulated states.
+
+    Args:
+        start: (11,) initial ego state.
+        plans: (B, 8, 3) poses in the ego rear-axle frame at 0.5 ... 4.0 s.
+    Returns:
+        reference (B, 41, 3) world-frame poses at 0.1 s and simulated states (B, 41, 11).
+    """
+    reference = plan_to_reference(
+        start[[State.X, State.Y, State.HEADING]],
+        plans,
+        np.asarray(config.plan_times),
+        config.dt,
+        config.num_steps,
+    )
+    starts = np.broadcast_to(start, (len(plans), NUM_STATE))
+    return reference, simulate(starts, [reference], config)[0]
