@@ -1,0 +1,480 @@
+"""The memory bank: embeddings of street-level images at nodes every few metres along lanes.
+
+Nodes are stored lane by lane (per-lane node ranges in CSR form, sorted along the lane), so
+the retriever reads a lane's nodes as one slice. Storage is a directory of plain ``.npy``
+arrays plus a ``manifest.json`` (format version, map, frame, spacing, encoder, dtype,
+checksums); it opens memory-mapped. No pickle anywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import uuid
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from memory_bank.lane_graph import LaneGraph
+
+# One place for the on-disk format version; bump it when the layout changes.
+FORMAT_VERSION = 1
+FORMAT_NAME = "prioreye-memory-bank"
+# RETRIEVAL.md: nodes every 5 m along every lane centerline.
+DEFAULT_SPACING = 5.0
+EMBEDDING_DTYPES = ("float32", "float16", "int8")
+# int8 embeddings use a symmetric per-node scale: value = int8 * scale, |int8| <= 127.
+INT8_LEVELS = 127.0
+
+Renderer = Callable[[np.ndarray], np.ndarray]
+Encoder = Callable[[np.ndarray], np.ndarray]
+
+_NODE_ARRAYS = ("node_xy", "node_heading", "node_lane", "node_order", "node_arclength",
+                "node_capture", "lane_node_offsets", "embeddings")
+
+
+@dataclasses.dataclass(frozen=True)
+class Imperfections:
+    """Street-View-like flaws applied by the builder (all off by default).
+
+    Attributes:
+      missing_rate: probability that a node has no image (the node is left out).
+      duplicate_rate: probability that a node reuses the previous node's capture on the
+        same lane (one panorama shared by several nodes): same embedding.
+      position_noise: std (m) of Gaussian noise on each stored node coordinate (the image
+        is taken at the true place; the recorded position is off).
+      seed: seed of the random draws.
+    """
+
+    missing_rate: float = 0.0
+    duplicate_rate: float = 0.0
+    position_noise: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("missing_rate", "duplicate_rate"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {value}")
+        if not self.position_noise >= 0.0:
+            raise ValueError(f"position_noise must be >= 0 m, got {self.position_noise}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MemoryBank:
+    """Nodes of the bank (M nodes, embedding dim Dm, L lanes of the graph it was built on).
+
+    Attributes:
+      node_xy: float64 [M, 2], map-frame node position (x, y), metres.
+      node_heading: float32 [M], lane heading at the node, rad in (-pi, pi].
+      node_lane: int32 [M], lane index in the lane graph.
+      node_order: int32 [M], k of the node's nominal place ``k * spacing`` along its lane
+        (gaps show missing nodes).
+      node_arclength: float32 [M], distance of the node from the lane start, metres.
+      node_capture: int32 [M], node whose image gave this node's embedding (itself unless
+        the capture is shared).
+      lane_node_offsets: int64 [L + 1], lane ``l``'s nodes are
+        ``lane_node_offsets[l]:lane_node_offsets[l + 1]``, sorted along the lane.
+      embeddings: [M, Dm] float32, float16 or int8 (possibly a read-only memory map).
+      embedding_scale: float32 [M] for int8 (value = int8 * scale), else ``None``.
+      manifest: metadata (format version, map name, frame, offset, spacing, encoder, dtype,
+        graph fingerprint, imperfections, node count, file checksums once saved).
+    """
+
+    node_xy: np.ndarray
+    node_heading: np.ndarray
+    node_lane: np.ndarray
+    node_order: np.ndarray
+    node_arclength: np.ndarray
+    node_capture: np.ndarray
+    lane_node_offsets: np.ndarray
+    embeddings: np.ndarray
+    embedding_scale: np.ndarray | None
+    manifest: Mapping[str, Any]
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.node_xy)
+
+    @property
+    def dim(self) -> int:
+        return int(self.embeddings.shape[1])
+
+    @property
+    def dtype(self) -> str:
+        return str(self.embeddings.dtype)
+
+    def embedding(self, nodes: np.ndarray) -> np.ndarray:
+        """float32 [..., Dm] embeddings of node indices ``nodes`` (int [...]), dequantized."""
+        nodes = np.asarray(nodes)
+        values = np.asarray(self.embeddings[nodes.reshape(-1)], np.float32)
+        if self.embedding_scale is not None:
+            values *= self.embedding_scale[nodes.reshape(-1)][:, None]
+        return values.reshape(*nodes.shape, self.dim)
+
+    def lane_nodes(self, lane: int) -> np.ndarray:
+        """int64 node indices of lane ``lane``, in order along the lane."""
+        return np.arange(self.lane_node_offsets[lane], self.lane_node_offsets[lane + 1])
+
+    # ------------------------------------------------------------------------------ build
+
+    @classmethod
+    def build(
+        cls,
+        graph: LaneGraph,
+        encode: Encoder,
+        render: Renderer,
+        *,
+        spacing: float = DEFAULT_SPACING,
+        batch_size: int = 64,
+        dtype: str = "float32",
+        imperfections: Imperfections | None = None,
+        encoder_name: str = "unnamed",
+        renderer_name: str = "unnamed",
+        map_name: str | None = None,
+        directory: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
+        progress: bool = True,
+    ) -> MemoryBank:
+        """Place nodes every ``spacing`` m along every lane, render and encode them.
+
+        Args:
+          graph: the lane graph (lanes and connectors).
+          encode: ``images uint8 [n, H, W, 3] -> float32 [n, Dm]``.
+          render: ``poses float64 [n, 3] (x m, y m, yaw rad, map frame) -> uint8 [n, H, W, 3]``.
+          spacing: metres between nodes along a lane (first node at the lane start).
+          batch_size: images rendered and encoded per call.
+          dtype: stored embedding dtype, one of ``float32``, ``float16``, ``int8``.
+          imperfections: missing nodes, shared captures, position noise.
+          directory: if given, the bank is built straight into this folder, resumably: an
+            interrupted build continues from its last finished batch when called again with
+            the same arguments, and an existing bank there is only replaced at the very end
+            (needs ``overwrite=True``).
+        Returns:
+          The bank (memory-mapped from ``directory`` when one is given).
+        """
+        if not spacing > 0:
+            raise ValueError(f"spacing must be positive metres, got {spacing}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if dtype not in EMBEDDING_DTYPES:
+            raise ValueError(f"dtype must be one of {EMBEDDING_DTYPES}, got {dtype!r}")
+        imperfections = imperfections or Imperfections()
+        layout = place_nodes(graph, spacing, imperfections)
+        manifest = {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "map_name": map_name or graph.source,
+            "frame": {"projection": graph.projection,
+                      "net_offset": [float(v) for v in graph.net_offset]},
+            "spacing": float(spacing),
+            "encoder": {"name": encoder_name, "dim": None},
+            "renderer": renderer_name,
+            "dtype": dtype,
+            "node_count": int(len(layout["node_xy"])),
+            "graph": {"fingerprint": graph.fingerprint, "num_lanes": graph.num_lanes,
+                      "source": graph.source},
+            "imperfections": dataclasses.asdict(imperfections),
+        }
+        captures = np.unique(layout["node_capture"])
+        if directory is None:
+            chunks = []
+            for start in tqdm(range(0, len(captures), batch_size), desc="memory bank",
+                              unit="batch", disable=not progress):
+                chunks.append(_encode_batch(encode, render, layout["capture_pose"],
+                                            captures[start:start + batch_size]))
+            if not chunks:
+                raise ValueError("the lane graph has no lanes: nothing to put in a bank")
+            values = np.concatenate(chunks)
+            manifest["encoder"]["dim"] = int(values.shape[1])
+            full = np.zeros((len(layout["node_xy"]), values.shape[1]), np.float32)
+            full[:] = values[np.searchsorted(captures, layout["node_capture"])]
+            embeddings, scale = quantize(full, dtype)
+            return cls(embeddings=embeddings, embedding_scale=scale, manifest=manifest,
+                       **{k: layout[k] for k in _NODE_ARRAYS if k != "embeddings"})
+        return _build_into(pathlib.Path(directory), layout, captures, manifest, encode,
+                           render, batch_size, overwrite, progress)
+
+    # ---------------------------------------------------------------------------- storage
+
+    def save(self, directory: str | os.PathLike[str], *, overwrite: bool = False) -> pathlib.Path:
+        """Write the bank as ``manifest.json`` + ``.npy`` files; atomic replace of the folder."""
+        target = pathlib.Path(directory)
+        if target.exists() and not overwrite:
+            raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
+        staging = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
+        staging.mkdir(parents=True)
+        try:
+            arrays = self._arrays()
+            for name, array in arrays.items():
+                np.save(staging / f"{name}.npy", np.ascontiguousarray(array), allow_pickle=False)
+            _write_manifest(staging, dict(self.manifest), arrays.keys())
+            _replace_directory(staging, target)
+        finally:
+            if staging.exists():
+                shutil.rmtree(staging)
+        return target
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike[str], *, verify: str = "full") -> MemoryBank:
+        """Open a saved bank memory-mapped.
+
+        Args:
+          verify: ``"full"`` checks every file's sha256 (reads all bytes once);
+            ``"fast"`` checks headers, shapes, dtypes and file sizes only (catches
+            truncation, not same-size tampering); ``"none"`` trusts the files.
+        Raises:
+          FileNotFoundError, or ValueError naming the file that is missing, truncated, of the
+          wrong shape, tampered (checksum), or of an unknown format version.
+        """
+        if verify not in ("full", "fast", "none"):
+            raise ValueError(f"verify must be 'full', 'fast' or 'none', got {verify!r}")
+        folder = pathlib.Path(directory)
+        manifest_path = folder / "manifest.json"
+        if not manifest_path.is_file():
+            raise FileNotFoundError(f"no memory bank at {folder} (missing {manifest_path.name})")
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ValueError(f"{manifest_path} is not valid JSON: {error}") from error
+        if manifest.get("format") != FORMAT_NAME:
+            raise ValueError(f"{manifest_path} is not a memory bank manifest "
+                             f"(format {manifest.get('format')!r})")
+        if manifest.get("format_version") != FORMAT_VERSION:
+            raise ValueError(
+                f"{manifest_path}: unknown format version {manifest.get('format_version')!r}; "
+                f"this library reads version {FORMAT_VERSION}; rebuild or convert the bank")
+        arrays = {}
+        for name, entry in manifest["files"].items():
+            arrays[name] = _open_array(folder / f"{name}.npy", entry, verify)
+        missing = [k for k in _NODE_ARRAYS if k not in arrays]
+        if missing:
+            raise ValueError(f"{manifest_path} lists no file for {missing}")
+        return cls(embedding_scale=arrays.get("embedding_scale"), manifest=manifest,
+                   **{k: arrays[k] for k in _NODE_ARRAYS})
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays = {k: getattr(self, k) for k in _NODE_ARRAYS}
+        if self.embedding_scale is not None:
+            arrays["embedding_scale"] = self.embedding_scale
+        return arrays
+
+    def with_dtype(self, dtype: str) -> MemoryBank:
+        """The same bank with embeddings stored as ``dtype`` (float32, float16, int8)."""
+        if dtype not in EMBEDDING_DTYPES:
+            raise ValueError(f"dtype must be one of {EMBEDDING_DTYPES}, got {dtype!r}")
+        embeddings, scale = quantize(self.embedding(np.arange(self.num_nodes)), dtype)
+        manifest = {k: v for k, v in self.manifest.items() if k != "files"}
+        manifest["dtype"] = dtype
+        return dataclasses.replace(self, embeddings=embeddings, embedding_scale=scale,
+                                   manifest=manifest)
+
+
+def quantize(values: np.ndarray, dtype: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """float32 [M, Dm] -> (stored embeddings [M, Dm] of ``dtype``, float32 [M] scale or None)."""
+    values = np.asarray(values, np.float32)
+    if dtype == "float32":
+        return values, None
+    if dtype == "float16":
+        return values.astype(np.float16), None
+    if dtype == "int8":
+        peak = np.abs(values).max(axis=1)
+        scale = np.where(peak > 0, peak / INT8_LEVELS, 1.0).astype(np.float32)
+        return np.rint(values / scale[:, None]).astype(np.int8), scale
+    raise ValueError(f"dtype must be one of {EMBEDDING_DTYPES}, got {dtype!r}")
+
+
+def place_nodes(graph: LaneGraph, spacing: float,
+                imperfections: Imperfections | None = None) -> dict[str, np.ndarray]:
+    """Nominal nodes at ``0, spacing, 2 spacing, ... < lane length`` on every lane (a lane
+    shorter than ``spacing`` gets one node at its start), then the imperfections.
+
+    Returns the node arrays of :class:`MemoryBank` (without embeddings) plus
+    ``capture_pose`` float64 [M, 3]: the true pose (x, y, yaw) each node's image is taken at.
+    """
+    imperfections = imperfections or Imperfections()
+    per_lane = np.maximum(1, np.ceil(graph.lane_length / spacing - 1e-9)).astype(np.int64)
+    lane = np.repeat(np.arange(graph.num_lanes, dtype=np.int64), per_lane)
+    order = np.arange(per_lane.sum()) - np.repeat(np.cumsum(per_lane) - per_lane, per_lane)
+    arclength = order * spacing
+    xy, heading = interpolate_along(graph, lane, arclength)
+    rng = np.random.default_rng(imperfections.seed)
+    keep = rng.random(len(lane)) >= imperfections.missing_rate
+    lane, order, arclength, xy, heading = (a[keep] for a in (lane, order, arclength, xy, heading))
+    count = len(lane)
+    capture = np.arange(count, dtype=np.int64)
+    shared = rng.random(count) < imperfections.duplicate_rate
+    shared[0:1] = False
+    shared[1:] &= lane[1:] == lane[:-1]
+    # A shared node takes the capture of the nearest earlier node that is not shared.
+    capture = np.maximum.accumulate(np.where(shared, 0, capture))
+    noise = rng.normal(0.0, imperfections.position_noise, (count, 2)) \
+        if imperfections.position_noise > 0 else np.zeros((count, 2))
+    offsets = np.zeros(graph.num_lanes + 1, np.int64)
+    np.cumsum(np.bincount(lane, minlength=graph.num_lanes), out=offsets[1:])
+    return {
+        "node_xy": xy + noise,
+        "node_heading": heading.astype(np.float32),
+        "node_lane": lane.astype(np.int32),
+        "node_order": order.astype(np.int32),
+        "node_arclength": arclength.astype(np.float32),
+        "node_capture": capture.astype(np.int32),
+        "lane_node_offsets": offsets,
+        "capture_pose": np.column_stack([xy, heading]),
+    }
+
+
+def interpolate_along(graph: LaneGraph, lane: np.ndarray,
+                      arclength: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points at ``arclength`` (m, clipped to the lane) along lanes ``lane`` (int [n]).
+
+    Returns (float64 [n, 2] map-frame xy, float64 [n] heading rad of the segment there).
+    """
+    lane = np.asarray(lane, np.int64)
+    s = np.clip(np.asarray(arclength, np.float64), 0.0, graph.lane_length[lane])
+    # Lanes laid end to end on one axis (1 m gaps) so one searchsorted serves all lanes.
+    base = np.concatenate([[0.0], np.cumsum(graph.lane_length + 1.0)])[:-1]
+    key = graph.vertex_arclength + base[graph.vertex_lane]
+    first = graph.vertex_offsets[lane]
+    last = graph.vertex_offsets[lane + 1] - 1
+    index = np.clip(np.searchsorted(key, base[lane] + s, side="right") - 1, first, last)
+    after = np.minimum(index + 1, last)
+    span = graph.vertex_arclength[after] - graph.vertex_arclength[index]
+    t = np.where(span > 0, (s - graph.vertex_arclength[index]) / np.where(span > 0, span, 1), 0)
+    xy = graph.vertices[index] + t[:, None] * (graph.vertices[after] - graph.vertices[index])
+    return xy, graph.vertex_heading[index]
+
+
+def _encode_batch(encode: Encoder, render: Renderer, poses: np.ndarray,
+                  nodes: np.ndarray) -> np.ndarray:
+    images = np.asarray(render(poses[nodes]))
+    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != len(nodes) \
+            or images.shape[-1] != 3:
+        raise ValueError(f"render must return uint8 [n={len(nodes)}, H, W, 3] images, got "
+                         f"{images.dtype} {images.shape}")
+    values = np.asarray(encode(images))
+    if values.ndim != 2 or values.shape[0] != len(nodes) or not np.issubdtype(values.dtype,
+                                                                               np.floating):
+        raise ValueError(f"encode must return float [n={len(nodes)}, Dm] embeddings, got "
+                         f"{values.dtype} {values.shape}")
+    if not np.all(np.isfinite(values)):
+        raise ValueError("encode returned non-finite embeddings (NaN or inf)")
+    return values.astype(np.float32)
+
+
+# ------------------------------------------------------------------------------ file helpers
+
+
+def _sha256(path: pathlib.Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _write_manifest(folder: pathlib.Path, manifest: dict[str, Any], names) -> None:
+    files = {}
+    for name in names:
+        path = folder / f"{name}.npy"
+        array = np.load(path, mmap_mode="r", allow_pickle=False)
+        files[name] = {"shape": list(array.shape), "dtype": str(array.dtype),
+                       "bytes": path.stat().st_size, "sha256": _sha256(path)}
+        del array
+    manifest["files"] = files
+    (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+
+
+def _open_array(path: pathlib.Path, entry: Mapping[str, Any], verify: str) -> np.ndarray:
+    if not path.is_file():
+        raise ValueError(f"memory bank file missing: {path}")
+    if verify != "none":
+        size = path.stat().st_size
+        if size != entry["bytes"]:
+            raise ValueError(f"memory bank file {path} has {size} bytes, the manifest says "
+                             f"{entry['bytes']} (truncated or replaced); rebuild the bank")
+    try:
+        array = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise ValueError(f"memory bank file {path} is unreadable: {error}") from error
+    if list(array.shape) != list(entry["shape"]) or str(array.dtype) != entry["dtype"]:
+        raise ValueError(f"memory bank file {path} holds {array.dtype} {array.shape}, the "
+                         f"manifest says {entry['dtype']} {tuple(entry['shape'])}")
+    if verify == "full" and _sha256(path) != entry["sha256"]:
+        raise ValueError(f"memory bank file {path} fails its sha256 checksum (changed after "
+                         "it was written); rebuild the bank")
+    return array
+
+
+def _replace_directory(staging: pathlib.Path, target: pathlib.Path) -> None:
+    """Move ``staging`` to ``target``; an old ``target`` is removed only after the move."""
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(target, old)
+        os.replace(staging, target)
+        shutil.rmtree(old)
+    else:
+        os.replace(staging, target)
+
+
+def _build_into(target: pathlib.Path, layout: dict[str, np.ndarray], captures: np.ndarray,
+                manifest: dict[str, Any], encode: Encoder, render: Renderer, batch_size: int,
+                overwrite: bool, progress: bool) -> MemoryBank:
+    """Resumable build: batches go into ``.<name>.partial/``, recorded in ``progress.json``."""
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
+    if len(captures) == 0:
+        raise ValueError("the lane graph has no lanes: nothing to put in a bank")
+    partial = target.with_name(f".{target.name}.partial")
+    key = hashlib.sha256(json.dumps({k: v for k, v in manifest.items()}, sort_keys=True,
+                                    default=str).encode()
+                         + layout["node_xy"].tobytes()).hexdigest()
+    state_path = partial / "progress.json"
+    state = json.loads(state_path.read_text()) if state_path.is_file() else None
+    if state is None or state.get("key") != key:
+        if partial.exists():
+            shutil.rmtree(partial)
+        partial.mkdir(parents=True)
+        state = {"key": key, "done": 0, "dim": None}
+    raw_path = partial / "captures.f32.npy"
+    batches = range(0, len(captures), batch_size)
+    with tqdm(total=len(batches), initial=state["done"], desc="memory bank", unit="batch",
+              disable=not progress) as bar:
+        for number, start in enumerate(batches):
+            if number < state["done"]:
+                continue
+            values = _encode_batch(encode, render, layout["capture_pose"],
+                                   captures[start:start + batch_size])
+            if state["dim"] is None:
+                state["dim"] = int(values.shape[1])
+                np.lib.format.open_memmap(raw_path, mode="w+", dtype=np.float32,
+                                          shape=(len(captures), state["dim"])).flush()
+            elif values.shape[1] != state["dim"]:
+                raise ValueError(f"encode changed its output dim from {state['dim']} to "
+                                 f"{values.shape[1]}")
+            raw = np.load(raw_path, mmap_mode="r+", allow_pickle=False)
+            raw[start:start + len(values)] = values
+            raw.flush()
+            del raw
+            state["done"] = number + 1
+            # Write-then-rename so an interrupted update never leaves a half-written state.
+            tmp = state_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(state))
+            os.replace(tmp, state_path)
+            bar.update(1)
+    raw = np.load(raw_path, mmap_mode="r", allow_pickle=False)
+    manifest["encoder"]["dim"] = state["dim"]
+    full = np.asarray(raw[np.searchsorted(captures, layout["node_capture"])], np.float32)
+    embeddings, scale = quantize(full, manifest["dtype"])
+    bank = MemoryBank(embeddings=embeddings, embedding_scale=scale, manifest=manifest,
+                      **{k: layout[k] for k in _NODE_ARRAYS if k != "embeddings"})
+    del raw
+    bank.save(target, overwrite=True)
+    shutil.rmtree(partial)
+    return MemoryBank.load(target, verify="fast")
