@@ -4,6 +4,20 @@ Inputs are the small frozen dataclasses of ``eval.scoring.inputs`` (``Scene`` an
 parts); outputs are ``eval.scoring.results.TokenScore`` rows.
 """
 
+from eval.scoring.aggregate import (
+    TableRow,
+    TwoStageGroup,
+    endpoint_weights,
+    format_table,
+    metric_means,
+    one_stage,
+    table_csv,
+    table_json,
+    table_rows,
+    token_rows_csv,
+    two_stage,
+    two_stage_entry,
+)
 from eval.scoring.config import ScoringConfig, VehicleConfig
 from eval.scoring.inputs import (
     AGENT_KINDS,
@@ -17,13 +31,23 @@ from eval.scoring.inputs import (
     validate_poses,
     validate_scene,
 )
+from eval.scoring.metrics import MapContext, prepare_map
 from eval.scoring.results import METRIC_NAMES, Metrics, TokenScore
+from eval.scoring.score import (
+    epdms,
+    human_filter,
+    invalid_rows,
+    pdm_closed_plan,
+    score_token,
+    score_tokens,
+)
 
 __all__ = [
     "AGENT_KINDS",
     "METRIC_NAMES",
     "EgoHistory",
     "MapAreas",
+    "MapContext",
     "Metrics",
     "ObjectKind",
     "Objects",
@@ -31,8 +55,27 @@ __all__ = [
     "Route",
     "Scene",
     "ScoringConfig",
+    "TableRow",
     "TokenScore",
+    "TwoStageGroup",
     "VehicleConfig",
+    "endpoint_weights",
+    "epdms",
+    "format_table",
+    "human_filter",
+    "invalid_rows",
+    "metric_means",
+    "one_stage",
+    "pdm_closed_plan",
+    "prepare_map",
+    "score_token",
+    "score_tokens",
+    "table_csv",
+    "table_json",
+    "table_rows",
+    "token_rows_csv",
+    "two_stage",
+    "two_stage_entry",
     "validate_poses",
     "validate_scene",
 ]

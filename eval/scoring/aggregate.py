@@ -1,0 +1,205 @@
+"""Split-level EPDMS: one-stage mean (navtest-like), two-stage weighting (navhard-like),
+and a per-metric table (the paper's Table 1 layout) as text, CSV and JSON.
+
+Values are fractions in [0, 1] in the data; the text table prints percent.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from eval.scoring.config import ScoringConfig
+from eval.scoring.results import METRIC_NAMES, TokenScore
+
+DEFAULT_CONFIG = ScoringConfig()
+
+
+def one_stage(rows: Sequence[TokenScore]) -> float:
+    """Mean token score over the valid rows (NaN when there is none)."""
+    scores = [row.score for row in rows if row.valid]
+    return float(np.mean(scores)) if scores else math.nan
+
+
+def metric_means(rows: Sequence[TokenScore]) -> dict[str, float]:
+    """Mean of each human-filtered sub-metric over the valid rows where it is defined,
+    plus ``epdms`` (mean score) and ``tokens`` (number of valid rows)."""
+    valid = [row for row in rows if row.valid]
+    out: dict[str, float] = {}
+    for name in METRIC_NAMES:
+        values = [getattr(row.filtered, name) for row in valid]
+        values = [v for v in values if not math.isnan(v)]
+        out[name] = float(np.mean(values)) if values else math.nan
+    out["epdms"] = one_stage(valid)
+    out["tokens"] = float(len(valid))
+    return out
+
+
+@dataclass(frozen=True)
+class TwoStageGroup:
+    """One stage-1 token, its predecessor, and their stage-2 follow-up scenes.
+
+    Attributes:
+        original: the stage-1 token's row (t = 0).
+        previous: the predecessor's row (t = -0.5 s), or None.
+        stage2_now: rows of the stage-2 scenes following ``original``.
+        starts_now: (N, 2) start positions [m] of those scenes (world frame).
+        stage2_previous: rows of the stage-2 scenes following ``previous``.
+        starts_previous: (N', 2) their start positions.
+    """
+
+    original: TokenScore
+    previous: TokenScore | None
+    stage2_now: tuple[TokenScore, ...]
+    starts_now: np.ndarray
+    stage2_previous: tuple[TokenScore, ...] = ()
+    starts_previous: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+
+def endpoint_weights(
+    final_pose: Sequence[float], starts: np.ndarray, config: ScoringConfig = DEFAULT_CONFIG
+) -> np.ndarray:
+    """Normalised weights (N,) of stage-2 scenes: exp(-d^2 / (2 var)), d the distance [m]
+    from the planned final pose to each scene's start; uniform if they sum to ~0."""
+    starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2)
+    if len(starts) == 0:
+        return np.zeros(0)
+    distance2 = np.sum((starts - np.asarray(final_pose[:2])[None]) ** 2, axis=1)
+    weights = np.exp(-distance2 / (2.0 * config.two_stage_variance))
+    total = weights.sum()
+    if not np.isfinite(total) or total < 1e-12:
+        return np.full(len(starts), 1.0 / len(starts))
+    return weights / total
+
+
+def _weighted_stage2(
+    anchor: TokenScore, rows: Sequence[TokenScore], starts: np.ndarray, config: ScoringConfig
+) -> float:
+    keep = [i for i, row in enumerate(rows) if row.valid]
+    if not keep:
+        return math.nan
+    weights = endpoint_weights(anchor.final_pose, np.asarray(starts)[keep], config)
+    return float(np.sum(weights * np.array([rows[i].score for i in keep])))
+
+
+def two_stage_entry(group: TwoStageGroup, config: ScoringConfig = DEFAULT_CONFIG) -> float:
+    """Score of one group: (s(orig) sum w s2_now + s(prev) sum w s2_prev) / 2.
+
+    Without a (valid) predecessor or its stage-2 scenes, the entry is
+    s(orig) sum w s2_now. NaN when the original token is invalid.
+    """
+    if not group.original.valid:
+        return math.nan
+    now = group.original.score * _weighted_stage2(
+        group.original, group.stage2_now, group.starts_now, config
+    )
+    prev = group.previous
+    if prev is None or not prev.valid or not group.stage2_previous:
+        return now
+    earlier = prev.score * _weighted_stage2(
+        prev, group.stage2_previous, group.starts_previous, config
+    )
+    if math.isnan(earlier):
+        return now
+    return 0.5 * (now + earlier)
+
+
+def two_stage(groups: Sequence[TwoStageGroup], config: ScoringConfig = DEFAULT_CONFIG) -> float:
+    """Two-stage EPDMS: mean entry score over the groups with a valid original token."""
+    entries = [two_stage_entry(group, config) for group in groups]
+    entries = [e for e in entries if not math.isnan(e)]
+    return float(np.mean(entries)) if entries else math.nan
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One line of a per-metric table: method, stage and mean values (fractions)."""
+
+    method: str
+    stage: str
+    values: dict[str, float]
+
+
+COLUMNS = (*METRIC_NAMES, "epdms")
+
+
+def table_rows(
+    method: str,
+    stage1: Sequence[TokenScore],
+    stage2: Sequence[TokenScore] | None = None,
+    epdms: float | None = None,
+) -> list[TableRow]:
+    """Table-1 lines for one method: stage 1 (and stage 2) means of every sub-metric and
+    EPDMS. With ``epdms`` (e.g. the two-stage aggregate) an extra "all" line carries it."""
+    rows = [TableRow(method, "S1", metric_means(stage1))]
+    if stage2 is not None:
+        rows.append(TableRow(method, "S2", metric_means(stage2)))
+    if epdms is not None:
+        values = {name: math.nan for name in COLUMNS}
+        values["epdms"] = float(epdms)
+        rows.append(TableRow(method, "all", values))
+    return rows
+
+
+def format_table(rows: Sequence[TableRow]) -> str:
+    """Fixed-width text table in percent (NaN printed as "-")."""
+    header = ["Method", "Stg."] + [name.upper() for name in COLUMNS]
+    lines = []
+    for row in rows:
+        cells = [row.method, row.stage]
+        for name in COLUMNS:
+            value = row.values.get(name, math.nan)
+            cells.append("-" if math.isnan(value) else f"{100.0 * value:.1f}")
+        lines.append(cells)
+    widths = [max(len(str(c)) for c in column) for column in zip(header, *lines, strict=True)]
+    render = [
+        "  ".join(
+            str(c).ljust(w) if i < 2 else str(c).rjust(w)
+            for i, (c, w) in enumerate(zip(cells, widths, strict=True))
+        )
+        for cells in [header, *lines]
+    ]
+    return "\n".join([render[0], "-" * len(render[0]), *render[1:]])
+
+
+def table_csv(rows: Sequence[TableRow]) -> str:
+    """CSV with fractions in [0, 1] (empty cell for NaN)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["method", "stage", *COLUMNS])
+    for row in rows:
+        values = [row.values.get(name, math.nan) for name in COLUMNS]
+        cells = ["" if math.isnan(v) else repr(v) for v in values]
+        writer.writerow([row.method, row.stage, *cells])
+    return buffer.getvalue()
+
+
+def table_json(rows: Sequence[TableRow]) -> str:
+    """JSON list of {method, stage, <metric>: fraction or null}."""
+    records = []
+    for row in rows:
+        record: dict[str, object] = {"method": row.method, "stage": row.stage}
+        for name in COLUMNS:
+            value = row.values.get(name, math.nan)
+            record[name] = None if math.isnan(value) else value
+        records.append(record)
+    return json.dumps(records, indent=2)
+
+
+def token_rows_csv(rows: Sequence[TokenScore]) -> str:
+    """Every token's flat row (``TokenScore.flat``) as CSV."""
+    buffer = io.StringIO()
+    if not rows:
+        return ""
+    fields = list(rows[0].flat())
+    writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow(row.flat())
+    return buffer.getvalue()
