@@ -1,0 +1,248 @@
+"""Simulation (reference, LQR tracker, bicycle) and comfort against independent references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import savgol_filter
+
+from eval.scoring.comfort import (
+    centre_acceleration,
+    comfort_checks,
+    extended_comfort,
+    phase_unwrap,
+    savgol_operator,
+)
+from eval.scoring.config import ScoringConfig
+from eval.scoring.simulation import (
+    NUM_STATE,
+    State,
+    _horizon_sums,
+    _track,
+    absolute_to_relative,
+    fit_profiles,
+    plan_to_reference,
+    relative_to_absolute,
+    simulate,
+    simulate_plans,
+)
+
+CONFIG = ScoringConfig()
+
+
+def start_state(speed: float, heading: float = 0.0) -> np.ndarray:
+    state = np.zeros(NUM_STATE)
+    state[State.HEADING] = heading
+    state[State.VX] = speed
+    return state
+
+
+def test_reference_interpolates_poses_and_unwraps_heading() -> None:
+    start = np.array([10.0, -2.0, np.pi - 0.05])
+    plans = np.zeros((1, 8, 3))
+    plans[0, :, 0] = np.arange(1, 9)
+    plans[0, :, 2] = 0.1 * np.arange(1, 9)  # crosses +pi in the world frame
+    reference = plan_to_reference(start, plans, np.asarray(CONFIG.plan_times), 0.1, 41)
+    assert reference.shape == (1, 41, 3)
+    np.testing.assert_allclose(reference[0, 0], start)
+    absolute = relative_to_absolute(start, plans[0])
+    np.testing.assert_allclose(reference[0, 5::5, :2], absolute[:, :2], atol=1e-12)
+    # At t = 0.7 s the heading is 0.1 + 0.4 * 0.1 past the start, across +pi: wrapped.
+    assert reference[0, 7, 2] == pytest.approx(-np.pi + 0.09)
+    assert np.all((reference[..., 2] >= -np.pi) & (reference[..., 2] < np.pi))
+    np.testing.assert_allclose(absolute_to_relative(start, absolute), plans[0], atol=1e-12)
+
+
+def test_tracker_follows_a_straight_constant_speed_plan_within_centimetres() -> None:
+    heading = 0.7
+    plans = np.zeros((1, 8, 3))
+    plans[0, :, 0] = 12.0 * 0.5 * np.arange(1, 9)
+    reference, states = simulate_plans(start_state(12.0, heading), plans, CONFIG)
+    error = np.linalg.norm(states[0, :, :2] - reference[0, :, :2], axis=-1)
+    assert error.max() < 0.01
+    np.testing.assert_allclose(states[0, :, State.VX], 12.0, atol=1e-9)
+    np.testing.assert_allclose(states[0, :, State.HEADING], heading, atol=1e-9)
+
+
+def test_tracker_reaches_a_lateral_offset_and_speed_change() -> None:
+    # Plan: accelerate 10 -> 14 m/s and move 1 m left; the tracker gets there smoothly.
+    t = 0.5 * np.arange(1, 9)
+    plans = np.stack([10 * t + 0.5 * t**2, np.clip(t / 2.0, 0, 1.0), np.zeros(8)], -1)[None]
+    reference, states = simulate_plans(start_state(10.0), plans, CONFIG)
+    assert states[0, -1, State.VX] == pytest.approx(14.0, abs=0.6)
+    assert states[0, -1, State.Y] == pytest.approx(1.0, abs=0.2)
+    assert np.abs(states[0, :, State.STEER]).max() < CONFIG.max_steering_angle
+
+
+def _explicit_lateral_command(state, target, velocity_profile, curvature, accel, config):
+    """The lateral LQR with explicit 3x3 matrix products over the horizon (batch_lqr.py)."""
+    dt, horizon, wheel_base = config.dt, config.tracking_horizon, config.vehicle.wheel_base
+    dx, dy = state[State.X] - target[0], state[State.Y] - target[1]
+    lateral = -dx * np.sin(target[2]) + dy * np.cos(target[2])
+    heading = np.arctan2(np.sin(state[State.HEADING] - target[2]),
+                         np.cos(state[State.HEADING] - target[2]))
+    x0 = np.array([lateral, heading, state[State.STEER]])
+    a_total, b_total, g_total = np.eye(3), np.zeros(3), np.zeros(3)
+    for k in range(horizon):
+        v = velocity_profile + accel * dt * k
+        step = np.eye(3)
+        step[0, 1] = v * dt
+        step[1, 2] = v * dt / wheel_base
+        a_total = step @ a_total
+        b_total = step @ b_total + np.array([0.0, 0.0, dt])
+        g_total = step @ g_total + np.array([0.0, -v * curvature[k] * dt, 0.0])
+    error = a_total @ x0 + g_total
+    error[1:] = np.arctan2(np.sin(error[1:]), np.cos(error[1:]))
+    q = np.diag(config.q_lateral)
+    return -(b_total @ q @ error) / (b_total @ q @ b_total + config.r_lateral)
+
+
+def test_closed_form_lateral_lqr_equals_the_explicit_matrix_products() -> None:
+    rng = np.random.default_rng(3)
+    weights, _ = _horizon_sums(CONFIG.tracking_horizon)
+    for _ in range(20):
+        state = np.zeros(NUM_STATE)
+        state[[State.X, State.Y, State.HEADING]] = rng.normal(size=3) * [1.0, 1.0, 0.2]
+        state[State.VX] = rng.uniform(1.0, 20.0)
+        state[State.STEER] = rng.normal() * 0.05
+        target = rng.normal(size=3) * [1.0, 1.0, 0.2]
+        reference_velocity = state[State.VX] + rng.normal()
+        curvature = rng.normal(size=CONFIG.tracking_horizon) * 0.02
+        accel, steer_rate = _track(
+            state[None], target[None, :2],
+            np.array([[np.cos(target[2]), np.sin(target[2]), target[2]]]),
+            np.array([reference_velocity]), (curvature @ weights.T)[None], CONFIG)
+        expected_accel = -10.0 * (state[State.VX] - reference_velocity) / 11.0
+        assert accel[0] == pytest.approx(expected_accel)
+        expected = _explicit_lateral_command(
+            state, target, state[State.VX], curvature, expected_accel, CONFIG)
+        assert steer_rate[0] == pytest.approx(expected, rel=1e-9, abs=1e-12)
+
+
+def test_stopping_controller_below_the_stopping_speed() -> None:
+    state = start_state(0.15)
+    accel, steer_rate = _track(
+        state[None], np.zeros((1, 2)), np.array([[1.0, 0.0, 0.0]]), np.array([0.1]),
+        np.zeros((1, 5)), CONFIG)
+    assert accel[0] == pytest.approx(-0.5 * (0.15 - 0.1))
+    assert steer_rate[0] == 0.0
+
+
+def test_batched_simulation_equals_one_by_one() -> None:
+    rng = np.random.default_rng(0)
+    t = 0.5 * np.arange(1, 9)
+    plans = np.stack([
+        np.stack([v * t, 0.05 * k * t**2, 0.02 * k * t], -1)
+        for v, k in zip(rng.uniform(2, 15, 4), rng.normal(size=4), strict=True)
+    ])
+    start = start_state(8.0)
+    _, together = simulate_plans(start, plans, CONFIG)
+    for row in range(len(plans)):
+        _, alone = simulate_plans(start, plans[row : row + 1], CONFIG)
+        np.testing.assert_allclose(together[row], alone[0], atol=1e-10)
+    # Groups of different lengths in one loop equal separate runs.
+    times = np.asarray(CONFIG.plan_times)
+    short = plan_to_reference(start[:3], plans, times, 0.1, 41)
+    longer = np.concatenate([short[:2], np.repeat(short[:2, -1:], 10, axis=1)], axis=1)
+    grouped = simulate(np.stack([start] * 4), [longer, short[2:]], CONFIG)
+    separate = simulate(np.stack([start] * 2), [longer], CONFIG)[0]
+    np.testing.assert_allclose(grouped[0], separate, atol=1e-10)
+    np.testing.assert_allclose(grouped[1], together[2:], atol=1e-10)
+
+
+def test_velocity_profile_fit_matches_a_direct_least_squares() -> None:
+    t = np.arange(41) * 0.1
+    x = 5.0 * t + 0.4 * t**2
+    poses = np.stack([x, np.zeros(41), np.zeros(41)], -1)[None]
+    velocity, curvature = fit_profiles(poses, CONFIG)
+    # Independent solve: unknowns [v0, a_0..a_38], displacement_k = v_k dt.
+    n, dt = 40, 0.1
+    design = np.zeros((n, n))
+    for k in range(n):
+        design[k, 0] = dt
+        design[k, 1 : k + 1] = dt**2
+    jerk = np.zeros((n - 2, n))
+    for i in range(n - 2):
+        jerk[i, i + 1], jerk[i, i + 2] = -1.0, 1.0
+    solution = np.linalg.lstsq(
+        np.vstack([design, np.sqrt(1e-4) * jerk]), np.concatenate([np.diff(x), np.zeros(n - 2)]),
+        rcond=None)[0]
+    expected = solution[0] + np.concatenate([[0.0], np.cumsum(solution[1:] * dt)])
+    np.testing.assert_allclose(velocity[0], expected, atol=1e-8)
+    np.testing.assert_allclose(curvature, 0.0, atol=1e-12)
+    # Speeds of x = 5 t + 0.4 t^2 at the displacement midpoints' start.
+    np.testing.assert_allclose(velocity[0, 1:-1], 5.0 + 0.8 * (t[1:-2] + 0.05), atol=0.02)
+
+
+def test_savgol_operator_is_scipy_exactly() -> None:
+    signal = np.random.default_rng(1).normal(size=(2, 55))
+    for window, order, deriv in [(55, 2, 0), (8, 2, 0), (15, 2, 1), (5, 3, 2)]:
+        np.testing.assert_allclose(
+            signal @ savgol_operator(55, window, order, deriv, 0.1),
+            savgol_filter(signal, window, order, deriv=deriv, delta=0.1, axis=-1),
+            atol=1e-10,
+        )
+
+
+def _comfort_states(accel: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    states = np.zeros((1, len(accel), NUM_STATE))
+    states[0, :, State.AX] = accel
+    states[0, :, State.HEADING] = heading
+    return states
+
+
+def test_comfort_checks_agree_with_scipy_formulas() -> None:
+    n, dt = 55, 0.1
+    t = np.arange(n) * dt
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        accel = rng.normal(scale=2.0) * np.sin(t * rng.uniform(0.5, 3.0)) + rng.normal(size=n) * 0.3
+        heading = np.cumsum(rng.normal(scale=0.05, size=n))
+        states = _comfort_states(accel, heading)
+        checks = comfort_checks(states, CONFIG)
+        lon = np.round(savgol_filter(accel, n, 2), 8)
+        smooth8 = np.round(savgol_filter(accel, 8, 2), 8)
+        lon_jerk = np.round(savgol_filter(smooth8, n, 2, deriv=1, delta=dt), 8)
+        magnitude = np.round(savgol_filter(np.abs(accel), 8, 2), 8)
+        jerk = np.round(savgol_filter(magnitude, n, 2, deriv=1, delta=dt), 8)
+        yaw_rate = np.round(savgol_filter(heading, 5, 2, deriv=1, delta=dt), 8)
+        yaw_accel = np.round(savgol_filter(heading, 5, 3, deriv=2, delta=dt), 8)
+        assert checks["lon_accel"][0] == bool(np.all((lon > -4.05) & (lon < 2.40)))
+        assert checks["lon_jerk"][0] == bool(np.all(np.abs(lon_jerk) < 4.13))
+        assert checks["jerk"][0] == bool(np.all(np.abs(jerk) < 8.37))
+        assert checks["yaw_rate"][0] == bool(np.all(np.abs(yaw_rate) < 0.95))
+        assert checks["yaw_accel"][0] == bool(np.all(np.abs(yaw_accel) < 1.93))
+        assert checks["lat_accel"][0]
+
+
+def test_comfort_bounds_are_strict_and_centre_shifted() -> None:
+    # Constant lon accel exactly at the upper bound fails (open interval).
+    states = _comfort_states(np.full(20, 2.40), np.zeros(20))
+    assert not comfort_checks(states, CONFIG)["lon_accel"][0]
+    states = _comfort_states(np.full(20, 2.39), np.zeros(20))
+    assert comfort_checks(states, CONFIG)["lon_accel"][0]
+    # The centre's acceleration adds 1.461 (w^2 + alpha).
+    states[0, :, State.YAW_RATE] = 0.5
+    states[0, :, State.YAW_ACCEL] = 0.1
+    ax, _ = centre_acceleration(states, CONFIG)
+    np.testing.assert_allclose(ax, 2.39 + 1.461 * (0.25 + 0.1))
+
+
+def test_phase_unwrap_removes_two_pi_jumps() -> None:
+    headings = np.array([3.0, -3.1, -2.9, 3.1])
+    unwrapped = phase_unwrap(headings)
+    assert np.all(np.abs(np.diff(unwrapped)) <= np.pi)
+    np.testing.assert_allclose(np.cos(unwrapped), np.cos(headings))
+
+
+def test_extended_comfort_thresholds_by_hand() -> None:
+    n = 41
+    steady = _comfort_states(np.zeros(n), np.zeros(n))
+    assert extended_comfort(steady, steady, CONFIG)[0] == 1.0
+    # A constant 0.6 m/s^2 difference in acceleration passes (RMS 0.6 <= 0.7), 0.8 fails.
+    for delta, expected in [(0.6, 1.0), (0.8, 0.0)]:
+        shifted = _comfort_states(np.full(n, delta), np.zeros(n))
+        assert extended_comfort(shifted, steady, CONFIG)[0] == expected
+    # A heading ramp of 0.15 rad/s against none fails the yaw-rate RMS (0.15 > 0.1).
+    turning = _comfort_states(np.zeros(n), 0.015 * np.arange(n))
+    assert extended_comfort(turning, steady, CONFIG)[0] == 0.0
