@@ -44,14 +44,25 @@ def _build_bank(args: argparse.Namespace) -> int:
     render = make_renderer(graph, path, size=args.size, drift=args.drift, seed=args.seed)
     encode = make_encoder()
     MemoryBank.build(
-        graph, encode, render,
-        spacing=args.spacing, batch_size=args.batch_size, dtype=args.dtype,
-        imperfections=Imperfections(missing_rate=args.missing_rate,
-                                    duplicate_rate=args.duplicate_rate,
-                                    position_noise=args.position_noise, seed=args.seed),
-        encoder_name=encode.name, renderer_name=render.name, map_name=name,
-        directory=args.out, overwrite=args.overwrite, progress=not args.quiet,
-    )  # fmt: skip
+        graph,
+        encode,
+        render,
+        spacing=args.spacing,
+        batch_size=args.batch_size,
+        dtype=args.dtype,
+        imperfections=Imperfections(
+            missing_rate=args.missing_rate,
+            duplicate_rate=args.duplicate_rate,
+            position_noise=args.position_noise,
+            seed=args.seed,
+        ),
+        encoder_name=encode.name,
+        renderer_name=render.name,
+        map_name=name,
+        directory=args.out,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
     if not args.quiet:
         print(f"memory bank of {name} written to {args.out}")
     return 0

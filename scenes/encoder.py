@@ -61,7 +61,7 @@ def _forward(weights: EncoderWeights, images: jax.Array) -> jax.Array:
             "SAME",
             dimension_numbers=("NHWC", "HWIO", "NHWC"),
         )
-        x = jax.nn.relu(x + jnp.asarray(bias))
+        x = jax.nn.relu(x + jnp.asarray(bias).reshape(1, 1, 1, -1))
     half = x.shape[1] // 2
     pooled = jnp.concatenate(
         [

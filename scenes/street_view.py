@@ -38,11 +38,11 @@ class StreetViewConfig:
     """
 
     size: int = 64
-    fov_deg: float = 90.0
-    height_m: float = 2.5
-    pitch_deg: float = 5.0
+    fov_deg: float = 60.0
+    height_m: float = 3.0
+    pitch_deg: float = 10.0
     forward_m: float = 1.5
-    max_range_m: float = 80.0
+    max_range_m: float = 100.0
     drift: float = 0.0
     seed: int = 0
     world_resolution_m: float = 0.25
@@ -125,7 +125,7 @@ def make_renderer(
     world = world_raster(roadmap, config.world_resolution_m)
     ground, distance, sky = ground_rays(config)
     below = np.isfinite(distance)
-    haze = np.clip(distance / config.max_range_m, 0.0, 1.0) ** 1.5
+    haze = 0.8 * np.clip(distance / config.max_range_m, 0.0, 1.0) ** 2
     haze = np.where(below, haze, 1.0)[..., None]
     ground_flat = ground.reshape(-1, 2)
     sky_rgb = (
