@@ -27,7 +27,8 @@ LENGTH = 200.0
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
-    """3 x 3 grid, 200 m streets, one lane per direction, a traffic light at C1 (the turns at B1 are unsignalised)."""
+    """3 x 3 grid, 200 m streets, one lane per direction, a traffic light at C1 only (the
+    turns at B1 are unsignalised, so the test cars do not queue)."""
     return netgenerate(
         tmp_path_factory.mktemp("grid"),
         "grid",
