@@ -1,0 +1,117 @@
+"""One-stage and two-stage aggregation, EPDMS weights, tables, and split scoring."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+
+import numpy as np
+import pytest
+
+from eval.scoring import (
+    Metrics,
+    TokenScore,
+    TwoStageGroup,
+    endpoint_weights,
+    epdms,
+    format_table,
+    human_filter,
+    metric_means,
+    one_stage,
+    score_tokens,
+    table_csv,
+    table_json,
+    table_rows,
+    two_stage,
+    two_stage_entry,
+)
+from eval.scoring import synthetic as syn
+
+ONES = Metrics(nc=1, dac=1, ddc=1, tlc=1, ep=1, ttc=1, lk=1, hc=1, ec=1)
+
+
+def row(token: str, score: float, final_xy=(0.0, 0.0), metrics: Metrics = ONES) -> TokenScore:
+    return TokenScore(token=token, valid=True, agent=metrics, filtered=metrics, score=score,
+                      final_pose=(final_xy[0], final_xy[1], 0.0))
+
+
+def test_epdms_weights_by_hand() -> None:
+    metrics = Metrics(nc=0.5, dac=1, ddc=1, tlc=1, ep=0.6, ttc=0, lk=1, hc=1, ec=0)
+    assert epdms(metrics) == pytest.approx(0.5 * (5 * 0.6 + 0 + 2 + 2 + 0) / 16)
+    no_ec = Metrics(**{**metrics.as_dict(), "ec": math.nan})
+    assert epdms(no_ec) == pytest.approx(0.5 * (5 * 0.6 + 2 + 2) / 14)
+
+
+def test_human_filter_sets_ones_where_the_human_scores_zero() -> None:
+    agent = Metrics(nc=0, dac=1, ddc=0.5, tlc=0, ep=0.3, ttc=0, lk=0, hc=1, ec=math.nan)
+    human = Metrics(nc=0, dac=1, ddc=0.5, tlc=1, ep=1, ttc=0, lk=1, hc=0, ec=math.nan)
+    filtered = human_filter(agent, human).as_dict()
+    assert math.isnan(filtered.pop("ec"))
+    assert filtered == {"nc": 1, "dac": 1, "ddc": 0.5, "tlc": 0, "ep": 0.3, "ttc": 1, "lk": 0,
+                        "hc": 1}
+
+
+def test_two_stage_group_weights_by_hand() -> None:
+    # Planned final pose at (10, 0); stage-2 starts at distances 0, 0.3 and 5 m.
+    original = row("orig", 0.8, final_xy=(10.0, 0.0))
+    previous = row("prev", 0.6, final_xy=(5.0, 0.0))
+    now = (row("a", 1.0), row("b", 0.5), row("c", 0.0))
+    starts_now = np.array([[10.0, 0.0], [10.0, 0.3], [15.0, 0.0]])
+    earlier = (row("d", 0.2), row("e", 0.9))
+    starts_prev = np.array([[5.0, 0.0], [5.0, 100.0]])  # the second gets weight ~0
+    group = TwoStageGroup(original, previous, now, starts_now, earlier, starts_prev)
+    w = np.exp(-np.array([0.0, 0.09, 25.0]) / 0.2)
+    w /= w.sum()
+    stage_now = 0.8 * (w[0] * 1.0 + w[1] * 0.5 + w[2] * 0.0)
+    stage_prev = 0.6 * 0.2
+    assert two_stage_entry(group) == pytest.approx(0.5 * (stage_now + stage_prev))
+    np.testing.assert_allclose(endpoint_weights(original.final_pose, starts_now), w)
+    # Weights that underflow fall back to uniform.
+    far = endpoint_weights((0.0, 0.0, 0.0), np.array([[1e3, 0.0], [2e3, 0.0]]))
+    np.testing.assert_allclose(far, [0.5, 0.5])
+    other = TwoStageGroup(row("o2", 1.0, (0.0, 0.0)), None, (row("f", 0.4),),
+                          np.array([[0.0, 0.0]]))
+    assert two_stage([group, other]) == pytest.approx(
+        (0.5 * (stage_now + stage_prev) + 0.4) / 2)
+
+
+def test_invalid_rows_are_skipped_in_means() -> None:
+    bad = TokenScore(token="bad", valid=False, error="objects.times ...")
+    rows = [row("a", 1.0), row("b", 0.5), bad]
+    assert one_stage(rows) == pytest.approx(0.75)
+    means = metric_means(rows)
+    assert means["tokens"] == 2 and means["epdms"] == pytest.approx(0.75)
+    assert math.isnan(one_stage([bad]))
+    bad_group = TwoStageGroup(bad, None, (row("x", 1.0),), np.zeros((1, 2)))
+    assert math.isnan(two_stage([bad_group]))
+
+
+def test_table_text_csv_json_agree() -> None:
+    half = Metrics(nc=1, dac=0.5, ddc=1, tlc=1, ep=0.5, ttc=1, lk=0, hc=1, ec=math.nan)
+    stage1 = [row("a", 0.9), row("b", 0.5, metrics=half)]
+    stage2 = [row("c", 0.25, metrics=half)]
+    rows = table_rows("PDM-Closed", stage1, stage2, epdms=0.42)
+    text = format_table(rows)
+    assert "PDM-Closed" in text and "S1" in text and "S2" in text
+    assert "75.0" in text  # mean DAC of stage 1: (1 + 0.5) / 2
+    records = json.loads(table_json(rows))
+    assert records[0]["dac"] == pytest.approx(0.75)
+    assert records[0]["ec"] == pytest.approx(1.0)  # NaN EC excluded from the mean
+    assert records[1]["ec"] is None
+    assert records[2]["epdms"] == pytest.approx(0.42)
+    parsed = list(csv.DictReader(io.StringIO(table_csv(rows))))
+    assert float(parsed[0]["epdms"]) == pytest.approx(0.7)
+    assert parsed[1]["ec"] == ""
+
+
+def test_score_tokens_keeps_going_after_a_bad_token() -> None:
+    scenes = [syn.scene(token="good", speed=8.0), syn.scene(token="bad", speed=8.0)]
+    plans = [syn.constant_speed_plan(8.0), np.zeros((3, 3))]
+    rows = score_tokens(scenes, plans, progress=False)
+    assert [r.valid for r in rows] == [True, False]
+    assert rows[1].token == "bad" and "(8, 3)" in rows[1].error
+    assert one_stage(rows) == pytest.approx(rows[0].score)
+    with pytest.raises(ValueError, match="2 scenes"):
+        score_tokens(scenes, plans[:1], progress=False)
