@@ -8,16 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-# Paper Fig. 4 / Table 4, in the paper's column order (SCENES.md, "Observations").
-SENSOR_CORRUPTIONS: tuple[str, ...] = (
-    "fingerprints",
-    "handprints",
-    "frost",
-    "mud_mild",
-    "mud_heavy",
-)
-# Paper Table 3 (RETRIEVAL.md, "Prior corruptions").
-PRIOR_CORRUPTIONS: tuple[str, ...] = ("visual", "spatial", "both")
+from memory_bank import CORRUPTIONS as PRIOR_CORRUPTIONS
+from scenes.corruptions import KINDS as SENSOR_CORRUPTIONS
 
 _LABELS = {
     "fingerprints": "Fingerprints",
