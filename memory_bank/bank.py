@@ -138,6 +138,7 @@ class MemoryBank:
         encoder_name: str = "unnamed",
         renderer_name: str = "unnamed",
         map_name: str | None = None,
+        network: str | None = None,
         directory: str | os.PathLike[str] | None = None,
         overwrite: bool = False,
         progress: bool = True,
@@ -152,6 +153,7 @@ class MemoryBank:
           batch_size: images rendered and encoded per call.
           dtype: stored embedding dtype, one of ``float32``, ``float16``, ``int8``.
           imperfections: missing nodes, shared captures, position noise.
+          network: how to find the road network again (``"berlin"`` or a path), recorded.
           directory: if given, the bank is built straight into this folder, resumably: an
             interrupted build continues from its last finished batch when called again with
             the same arguments, and an existing bank there is only replaced at the very end
@@ -167,21 +169,11 @@ class MemoryBank:
             raise ValueError(f"dtype must be one of {EMBEDDING_DTYPES}, got {dtype!r}")
         imperfections = imperfections or Imperfections()
         layout = place_nodes(graph, spacing, imperfections)
-        manifest = {
-            "format": FORMAT_NAME,
-            "format_version": FORMAT_VERSION,
-            "map_name": map_name or graph.source,
-            "frame": {"projection": graph.projection,
-                      "net_offset": [float(v) for v in graph.net_offset]},
-            "spacing": float(spacing),
-            "encoder": {"name": encoder_name, "dim": None},
-            "renderer": renderer_name,
-            "dtype": dtype,
-            "node_count": int(len(layout["node_xy"])),
-            "graph": {"fingerprint": graph.fingerprint, "num_lanes": graph.num_lanes,
-                      "source": graph.source},
-            "imperfections": dataclasses.asdict(imperfections),
-        }
+        manifest = make_manifest(
+            graph, map_name=map_name or graph.source, spacing=spacing, encoder_name=encoder_name,
+            dim=None, renderer_name=renderer_name, dtype=dtype,
+            node_count=len(layout["node_xy"]), imperfections=dataclasses.asdict(imperfections),
+            network=network)
         captures = np.unique(layout["node_capture"])
         if directory is None:
             chunks = []
@@ -274,6 +266,28 @@ class MemoryBank:
         manifest["dtype"] = dtype
         return dataclasses.replace(self, embeddings=embeddings, embedding_scale=scale,
                                    manifest=manifest)
+
+
+def make_manifest(graph: LaneGraph, *, map_name: str, spacing: float, encoder_name: str,
+                  dim: int | None, renderer_name: str, dtype: str, node_count: int,
+                  imperfections: Mapping[str, Any], network: str | None) -> dict[str, Any]:
+    """The manifest of a bank on ``graph`` (``files`` and checksums are added on save)."""
+    return {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "map_name": map_name,
+        "network": network,
+        "frame": {"projection": graph.projection,
+                  "net_offset": [float(v) for v in graph.net_offset]},
+        "spacing": float(spacing),
+        "encoder": {"name": encoder_name, "dim": dim},
+        "renderer": renderer_name,
+        "dtype": dtype,
+        "node_count": int(node_count),
+        "graph": {"fingerprint": graph.fingerprint, "num_lanes": graph.num_lanes,
+                  "source": graph.source},
+        "imperfections": dict(imperfections),
+    }
 
 
 def quantize(values: np.ndarray, dtype: str) -> tuple[np.ndarray, np.ndarray | None]:
