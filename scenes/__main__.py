@@ -25,7 +25,12 @@ def _generate(args: argparse.Namespace) -> int:
         observation=ObservationConfig(size=args.size, range_m=args.range),
     )
     out = generate_split(
-        args.network, config, args.out, progress=not args.quiet, overwrite=args.overwrite
+        args.network,
+        config,
+        args.out,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+        chunk_size=args.chunk_size,
     )
     split = open_split(out)
     if not args.quiet:
@@ -128,6 +133,12 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--range", type=float, default=32.0, help="sensor range in metres (32)")
     g.add_argument("--out", required=True, help="output directory of the split")
     g.add_argument("--overwrite", action="store_true", help="replace a split made with other args")
+    g.add_argument(
+        "--chunk-size",
+        type=int,
+        default=128,
+        help="tokens per resumable chunk (128); output does not depend on it",
+    )
     g.add_argument("--quiet", action="store_true", help="no progress bars")
     g.set_defaults(run=_generate)
 

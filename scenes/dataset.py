@@ -301,17 +301,21 @@ def generate_split(
     *,
     progress: bool = True,
     overwrite: bool = False,
+    chunk_size: int = _CHUNK,
 ) -> pathlib.Path:
     """Simulate, cut and render one split into `out_dir` (layout: module docstring).
 
     Resumable: finished chunks of tokens are kept under `out_dir/.partial/` and reused by a
     rerun with the same config; the manifest is written last, so a directory without one is
     never mistaken for a complete split. The same network and config give byte-identical
-    files. ValueError for a bad network, zero tokens, or an existing split made with another
-    config (pass overwrite=True to replace it).
+    files, whatever `chunk_size` (tokens per resumable chunk). ValueError for a bad
+    network, zero tokens, or an existing split made with another config (pass
+    overwrite=True to replace it).
     """
     from tqdm import tqdm
 
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size={chunk_size} must be >= 1")
     path, name = resolve_network(network)
     out = pathlib.Path(out_dir)
     manifest_path = out / MANIFEST
@@ -343,18 +347,19 @@ def generate_split(
         )
     if manifest_path.exists():
         manifest_path.unlink()
-    partial = out / ".partial" / config.digest()
+    partial = out / ".partial" / f"{config.digest()}-{chunk_size}"
     partial.mkdir(parents=True, exist_ok=True)
     token_config = config.token_config
     world = world_raster(roadmap, config.observation.world_resolution_m)
     grid = pixel_grid(config.observation)
     agent_now = int(np.flatnonzero(np.abs(token_config.agent_times()) < 1e-9)[0])
     cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    chunks = [partial / f"chunk_{i:05d}.npz" for i in range(0, len(specs), _CHUNK)]
+    count = -(-len(specs) // chunk_size)
+    chunks = [partial / f"chunk_{i:05d}.npz" for i in range(count)]
     bar = tqdm(total=len(specs), desc=f"tokens {config.split}", unit="tok", disable=not progress)
     for c, chunk_path in enumerate(chunks):
-        start = c * _CHUNK
-        batch = specs[start : start + _CHUNK]
+        start = c * chunk_size
+        batch = specs[start : start + chunk_size]
         if chunk_path.exists():
             bar.update(len(batch))
             continue

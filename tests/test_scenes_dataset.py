@@ -1,0 +1,313 @@
+"""scenes: splits on disk (layout, determinism, resume, errors), Token round trip, CLI, plot."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from memory_bank import netgenerate
+from scenes.__main__ import main
+from scenes.dataset import SplitConfig, generate_split, open_split
+from scenes.observation import pixel_grid, render_observation
+from scenes.roadmap import RoadMap
+from scenes.tokens import TokenConfig, make_token
+from scenes.traffic import simulate
+from scenes.world import world_raster
+
+ONE_STAGE = SplitConfig(
+    split="mini", seed=11, tokens=40, window_s=(5.0, 45.0), insert_rate_per_s=0.5
+)
+TWO_STAGE = SplitConfig(
+    split="hard",
+    seed=12,
+    tokens=3,
+    two_stage=True,
+    stage2_per_group=2,
+    window_s=(5.0, 30.0),
+    insert_rate_per_s=0.5,
+)
+
+
+@pytest.fixture(scope="module")
+def network(tmp_path_factory):
+    return netgenerate(
+        tmp_path_factory.mktemp("net"),
+        "grid",
+        seed=0,
+        grid_number=3,
+        grid_length=150.0,
+        tls_set="B1",
+    )
+
+
+@pytest.fixture(scope="module")
+def one_stage(network, tmp_path_factory):
+    return generate_split(
+        network, ONE_STAGE, tmp_path_factory.mktemp("s1") / "mini", progress=False
+    )
+
+
+@pytest.fixture(scope="module")
+def two_stage(network, tmp_path_factory):
+    return generate_split(
+        network, TWO_STAGE, tmp_path_factory.mktemp("s2") / "hard", progress=False
+    )
+
+
+def _files(directory: pathlib.Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
+
+
+def test_layout_shapes_and_manifest(one_stage):
+    split = open_split(one_stage, verify="full")
+    a, m = split.arrays, split.manifest
+    assert len(split) == 40 and m["counts"]["tokens"] == 40 and m["split"] == "mini"
+    assert m["seed"] == 11 and m["network"]["file"] == "network.net.xml"
+    expected = {
+        "observation": ((40, 64, 64, 3), np.uint8),
+        "ego_pose": ((40, 3), np.float64),
+        "ego_status": ((40, 8), np.float32),
+        "command": ((40,), np.int8),
+        "future": ((40, 8, 3), np.float32),
+        "prev_index": ((40,), np.int64),
+        "ego_states": ((40, 56, 8), np.float64),  # -1.5 .. 4.0 s at 0.1 s
+        "agent_boxes": ((40, 12, 32, 5), np.float32),  # -1.5 .. 4.0 s at 2 Hz
+        "agent_valid": ((40, 12, 32), np.bool_),
+    }
+    for name, (shape, dtype) in expected.items():
+        assert a[name].shape == shape and a[name].dtype == dtype, name
+        assert isinstance(a[name], np.memmap)
+    np.testing.assert_array_equal(a["command"], np.argmax(a["ego_status"][:, 4:], axis=1))
+    assert len(a["route_lane_offsets"]) == 41 and a["route_lane_offsets"][-1] == len(
+        a["route_lanes"]
+    )
+    assert m["sizes"]["agent_times_s"] == [-1.5 + 0.5 * k for k in range(12)]
+    for name, entry in m["files"].items():
+        assert (one_stage / name).stat().st_size == entry["bytes"]
+    # Tokens 0.5 s apart of the same ego are linked.
+    prev = a["prev_index"]
+    linked = np.flatnonzero(prev >= 0)
+    assert len(linked) >= 30
+    np.testing.assert_allclose(a["time_s"][linked] - a["time_s"][prev[linked]], 0.5)
+    np.testing.assert_array_equal(a["ego_id"][linked], a["ego_id"][prev[linked]])
+    assert not a["is_prev"].any() and (a["stage"] == 1).all() and (a["group"] == -1).all()
+
+
+def test_tokens_equal_a_fresh_cut_from_the_log(one_stage, network):
+    """save == load: tokens read back equal tokens cut from a new simulation of the log."""
+    split = open_split(one_stage)
+    roadmap = RoadMap.from_sumo(network)
+    log = simulate(network, ONE_STAGE.traffic_config)
+    world = world_raster(roadmap)
+    grid = pixel_grid(ONE_STAGE.observation)
+    for i in (0, 17, 39):
+        stored = split.token(i)
+        fresh = make_token(log, roadmap, stored.ego_id, stored.time_s, TokenConfig(), index=i)
+        for field in (
+            "ego_pose",
+            "ego_status",
+            "future",
+            "ego_states",
+            "agent_ids",
+            "agent_boxes",
+            "agent_velocity",
+            "agent_valid",
+            "light_states",
+            "route_lanes",
+            "route_roadblocks",
+        ):
+            np.testing.assert_array_equal(getattr(stored, field), getattr(fresh, field), field)
+        assert stored.command == fresh.command
+        now = 3  # agent frame of t = 0
+        valid = fresh.agent_valid[now]
+        image = render_observation(
+            world,
+            fresh.ego_pose,
+            fresh.agent_boxes[now][valid],
+            fresh.light_states[now],
+            ONE_STAGE.observation,
+            grid,
+        )
+        np.testing.assert_array_equal(split.arrays["observation"][i], image)
+    assert split.roadmap() is split.roadmap()
+    assert split.roadmap().graph.fingerprint == roadmap.graph.fingerprint
+
+
+def test_same_seed_byte_identical(one_stage, network, tmp_path):
+    again = generate_split(network, ONE_STAGE, tmp_path / "again", progress=False, chunk_size=7)
+    assert _files(again) == _files(one_stage)
+    other = generate_split(
+        network,
+        SplitConfig(**{**ONE_STAGE.__dict__, "seed": 13}),
+        tmp_path / "other",
+        progress=False,
+    )
+    assert _files(other)["ego_pose.npy"] != _files(one_stage)["ego_pose.npy"]
+
+
+def test_two_stage_groups(two_stage):
+    split = open_split(two_stage)
+    a = split.arrays
+    # Per entry: predecessor, stage-1 token, then 2 x (stage-2 predecessor, stage-2 token).
+    assert len(split) == 3 * (2 + 2 * 2)
+    assert split.manifest["counts"]["groups"] == 3 and split.manifest["counts"]["scored"] == 3
+    assert a["agent_boxes"].shape[1] == 20  # -1.5 .. 8 s at 2 Hz
+    entries = np.flatnonzero((a["stage"] == 1) & ~a["is_prev"])
+    for entry in entries:
+        token = split.token(int(entry))
+        prev = split.token(token.prev_index)
+        assert prev.is_prev and prev.time_s == pytest.approx(token.time_s - 0.5)
+        members = np.flatnonzero((a["group"] == entry) & ~a["is_prev"])
+        assert len(members) == 2
+        for member in members:
+            s2 = split.token(int(member))
+            assert s2.stage == 2 and s2.time_s == pytest.approx(token.time_s + 4.0)
+            s2_prev = split.token(s2.prev_index)
+            assert s2_prev.is_prev and s2_prev.group == entry
+            np.testing.assert_array_equal(s2_prev.perturbation, s2.perturbation)
+            # The perturbed start: the logged pose at t0 + 4 s moved sideways and turned.
+            k = int(np.argmin(np.abs(token.ego_times - 4.0)))
+            logged = token.ego_states[k, :3]
+            lateral, heading, _ = s2.perturbation.astype(np.float64)
+            side = np.array([-np.sin(logged[2]), np.cos(logged[2])])
+            np.testing.assert_allclose(s2.ego_pose[:2], logged[:2] + lateral * side, atol=1e-6)
+            assert np.cos(s2.ego_pose[2] - logged[2] - heading) == pytest.approx(1.0)
+
+
+def test_resume_after_kill(network, one_stage, tmp_path):
+    out = tmp_path / "killed"
+    command = [
+        sys.executable,
+        "-m",
+        "scenes",
+        "generate",
+        "--network",
+        str(network),
+        "--split",
+        "mini",
+        "--seed",
+        "11",
+        "--tokens",
+        "40",
+        "--window",
+        "5",
+        "45",
+        "--rate",
+        "0.5",
+        "--out",
+        str(out),
+        "--chunk-size",
+        "2",
+        "--quiet",
+    ]
+    root = pathlib.Path(__file__).resolve().parents[1]
+    process = subprocess.Popen(command, cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
+    deadline = time.monotonic() + 120
+    while not list(out.glob(".partial/*/chunk_00000.npz")):
+        assert process.poll() is None, "generation ended before it could be interrupted"
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    process.kill()
+    process.wait()
+    assert not (out / "manifest.json").exists()
+    with pytest.raises(ValueError, match="did not finish"):
+        open_split(out)
+    done = sorted(p.name for p in out.glob(".partial/*/chunk_*.npz"))
+    assert 1 <= len(done) < 20  # interrupted part-way: some of the 20 chunks are finished
+    assert main(command[3:]) == 0  # resume in-process, reusing the finished chunks
+    assert _files(out) == _files(one_stage)  # identical to the uninterrupted run
+    assert not (out / ".partial").exists()
+
+
+def test_bad_inputs_leave_nothing_complete(network, one_stage, tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        generate_split(tmp_path / "nope.net.xml", ONE_STAGE, tmp_path / "a", progress=False)
+    bad = tmp_path / "bad.net.xml"
+    bad.write_text("<net><broken")
+    with pytest.raises(ValueError, match="not a SUMO network"):
+        generate_split(bad, ONE_STAGE, tmp_path / "b", progress=False)
+    empty = SplitConfig(
+        split="empty", seed=1, tokens=5, window_s=(5.0, 20.0), insert_rate_per_s=0.0
+    )
+    with pytest.raises(ValueError, match="zero tokens"):
+        generate_split(network, empty, tmp_path / "c", progress=False)
+    too_many = SplitConfig(**{**ONE_STAGE.__dict__, "tokens": 100_000})
+    with pytest.raises(ValueError, match="only"):
+        generate_split(network, too_many, tmp_path / "d", progress=False)
+    for name in "abcd":
+        assert not (tmp_path / name / "manifest.json").exists()
+    with pytest.raises(ValueError, match="tokens >= 1"):
+        SplitConfig(tokens=0)
+    # An existing split made with another config is not silently replaced.
+    with pytest.raises(ValueError, match="another config"):
+        generate_split(
+            network, SplitConfig(**{**ONE_STAGE.__dict__, "seed": 99}), one_stage, progress=False
+        )
+    # A truncated file is reported by name.
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for name, data in _files(one_stage).items():
+        (copy / name).write_bytes(data)
+    (copy / "future.npy").write_bytes(_files(one_stage)["future.npy"][:-16])
+    with pytest.raises(ValueError, match="future.npy"):
+        open_split(copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="version"):
+        open_split(copy)
+
+
+def test_cli_errors_and_info(network, one_stage, capsys):
+    assert (
+        main(
+            [
+                "generate",
+                "--network",
+                "missing.net.xml",
+                "--split",
+                "x",
+                "--tokens",
+                "3",
+                "--out",
+                "unused",
+            ]
+        )
+        == 2
+    )
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["info", str(one_stage)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["counts"]["tokens"] == 40 and "files" not in printed
+
+
+def test_bev_plot(one_stage):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from scenes.plot import bev
+
+    split = open_split(one_stage)
+    token = split.token(5)
+
+    class Priors:
+        positions = np.array([[5.0, 0.0], [10.0, 0.0], [0.0, 0.0]])
+        mask = np.array([True, True, False])
+
+    figure, ax = plt.subplots()
+    bev(ax, split.roadmap(), token, priors=Priors(), plans={"a": token.future, "b": token.future})
+    agents = int(token.agent_valid[3].sum())
+    # Two plans, the human log; patches: map polygons, agents and the ego.
+    assert len(ax.lines) == 3
+    assert len(ax.patches) >= agents + 1
+    assert ax.collections[0].get_offsets().shape == (2, 2)  # only the valid priors
+    plt.close(figure)
