@@ -196,24 +196,33 @@ def candidate_pairs(
     Returns:
         (rows, steps, objects) index arrays, sorted by step, then row, then object.
     """
+    empty = np.zeros(0, dtype=int)
     if object_corners.shape[0] == 0:
-        empty = np.zeros(0, dtype=int)
         return empty, empty, empty
+    # Objects whose boxes never come near any ego box are dropped first (cheap bounds).
+    ego_low = ego_corners.min(axis=(0, 1, 2))
+    ego_high = ego_corners.max(axis=(0, 1, 2))
+    obj_low = np.where(object_valid[..., None, None], object_corners, np.inf).min(axis=(1, 2))
+    obj_high = np.where(object_valid[..., None, None], object_corners, -np.inf).max(axis=(1, 2))
+    near = np.all((obj_low <= ego_high) & (obj_high >= ego_low), axis=1)
+    keep = np.nonzero(near)[0]
+    if len(keep) == 0:
+        return empty, empty, empty
+    object_corners, object_valid = object_corners[keep], object_valid[keep]
     ego_centre = ego_corners.mean(axis=-2)  # (B, S, 2)
     ego_radius = np.linalg.norm(ego_corners[..., 0, :] - ego_centre, axis=-1)
     obj_centre = object_corners.mean(axis=-2)  # (A, S, 2)
     obj_radius = np.linalg.norm(object_corners[..., 0, :] - obj_centre, axis=-1)
-    delta = ego_centre[:, None] - obj_centre[None]  # (B, A, S, 2)
-    close = np.einsum("basi,basi->bas", delta, delta) <= (
-        ego_radius[:, None] + obj_radius[None]
-    ) ** 2
-    close &= object_valid[None]
+    dx = ego_centre[:, None, :, 0] - obj_centre[None, :, :, 0]  # (B, A, S)
+    dy = ego_centre[:, None, :, 1] - obj_centre[None, :, :, 1]
+    reach = ego_radius[:, None] + obj_radius[None]
+    close = (dx * dx + dy * dy <= reach * reach) & object_valid[None]
     rows, objs, steps = np.nonzero(close)
     if len(rows):
         hit = quads_intersect(ego_corners[rows, steps], object_corners[objs, steps])
         rows, objs, steps = rows[hit], objs[hit], steps[hit]
     order = np.lexsort((objs, rows, steps))
-    return rows[order], steps[order], objs[order]
+    return rows[order], steps[order], keep[objs[order]]
 
 
 def bearing(ego_states: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -176,18 +176,20 @@ def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> Eg
     )
 
 
-def _segment_hits_quad(start: np.ndarray, end: np.ndarray, quad: np.ndarray) -> bool:
-    """Does the segment start-end (2,) touch or cross the convex quad (4, 2)?"""
-    segment = np.stack([start, end, end, start])  # a degenerate quad for the axis test
-    axes = [quad[1] - quad[0], quad[2] - quad[1], end - start]
-    for axis in axes:
-        normal = np.array([-axis[1], axis[0]])
-        if not np.any(normal):
-            continue
-        a, b = segment @ normal, quad @ normal
-        if a.max() < b.min() or b.max() < a.min():
-            return False
-    return True
+def segments_hit_quads(start: np.ndarray, end: np.ndarray, quads: np.ndarray) -> np.ndarray:
+    """Do segments start-end (N, 2) touch or cross convex quads (N, 4, 2)? (N,) bool.
+
+    Separating-axis test on the quad's two edge normals and the segment's normal.
+    """
+    segment = np.stack([start, end], axis=1)  # (N, 2, 2)
+    axes = np.stack([quads[:, 1] - quads[:, 0], quads[:, 2] - quads[:, 1], end - start], axis=1)
+    normals = np.stack([-axes[..., 1], axes[..., 0]], axis=-1)  # (N, 3, 2)
+    proj_segment = np.einsum("npi,nai->nap", segment, normals)
+    proj_quad = np.einsum("nqi,nai->naq", quads, normals)
+    separated = (proj_segment.max(-1) < proj_quad.min(-1)) | (
+        proj_quad.max(-1) < proj_segment.min(-1)
+    )
+    return ~separated.any(axis=1)
 
 
 def no_at_fault_collision(
@@ -197,39 +199,52 @@ def no_at_fault_collision(
     areas: EgoAreas,
     config: ScoringConfig,
 ) -> np.ndarray:
-    """NC (B,) in {0, 0.5, 1}: first contacts typed and judged as NAVSIM does."""
+    """NC (B,) in {0, 0.5, 1}: contacts typed and judged as NAVSIM does.
+
+    Per row, objects are visited in time order; a non-at-fault contact makes the object
+    ignored afterwards, an at-fault one scores 0 (agents) or 0.5 (static objects).
+    """
     batch, steps = states.shape[:2]
     scores = np.ones(batch)
     object_corners = tracks.corners[:, :steps]
     rows, times, objects = candidate_pairs(
         coords[:, :, :4], object_corners, tracks.valid[:, :steps]
     )
+    if len(rows) == 0:
+        return scores
+    # Type every contact at once (nuplan collision_utils order), then walk them in order.
+    ego = states[rows, times]
+    speed = np.hypot(ego[:, State.VX], ego[:, State.VY])
+    track_stopped = tracks.is_static[objects] | (
+        tracks.first_speed[objects] <= config.stopped_speed_threshold
+    )
+    behind = bearing(ego, tracks.pose[objects, times, :2]) > np.deg2rad(
+        config.agent_behind_angle_deg
+    )
+    front = segments_hit_quads(
+        coords[rows, times, FRONT_LEFT], coords[rows, times, FRONT_RIGHT],
+        object_corners[objects, times],
+    )
+    kind = np.select(
+        [speed <= config.stopped_speed_threshold, track_stopped, behind, front],
+        [STOPPED_EGO, STOPPED_TRACK, ACTIVE_REAR, ACTIVE_FRONT],
+        default=ACTIVE_LATERAL,
+    )
+    off_lane = areas.multiple_lanes[rows, times] | areas.non_drivable[rows, times]
+    at_fault = (kind == ACTIVE_FRONT) | (kind == STOPPED_TRACK) | (
+        (kind == ACTIVE_LATERAL) & off_lane
+    )
+    value = np.where(
+        tracks.is_agent[objects], config.agent_collision_score, config.static_collision_score
+    )
     ignored: list[set[int]] = [set() for _ in range(batch)]
-    speeds = np.hypot(states[..., State.VX], states[..., State.VY])
-    behind = np.deg2rad(config.agent_behind_angle_deg)
-    for row, time, obj in zip(rows.tolist(), times.tolist(), objects.tolist(), strict=True):
+    for row, obj, fault, cost in zip(
+        rows.tolist(), objects.tolist(), at_fault.tolist(), value.tolist(), strict=True
+    ):
         if obj in ignored[row]:
             continue
-        if speeds[row, time] <= config.stopped_speed_threshold:
-            kind = STOPPED_EGO
-        elif tracks.is_static[obj] or tracks.first_speed[obj] <= config.stopped_speed_threshold:
-            kind = STOPPED_TRACK
-        elif bearing(states[row, time], tracks.pose[obj, time, :2]) > behind:
-            kind = ACTIVE_REAR
-        elif _segment_hits_quad(
-            coords[row, time, FRONT_LEFT], coords[row, time, FRONT_RIGHT], object_corners[obj, time]
-        ):
-            kind = ACTIVE_FRONT
-        else:
-            kind = ACTIVE_LATERAL
-        off_lane = areas.multiple_lanes[row, time] or areas.non_drivable[row, time]
-        if kind in (ACTIVE_FRONT, STOPPED_TRACK) or (kind == ACTIVE_LATERAL and off_lane):
-            value = (
-                config.agent_collision_score
-                if tracks.is_agent[obj]
-                else config.static_collision_score
-            )
-            scores[row] = min(scores[row], value)
+        if fault:
+            scores[row] = min(scores[row], cost)
         else:
             ignored[row].add(obj)
     return scores
@@ -330,20 +345,24 @@ def time_to_collision(
         object_corners.reshape(len(tracks.ids), -1, 4, 2),
         object_valid.reshape(len(tracks.ids), -1),
     )
-    ahead = np.deg2rad(config.agent_ahead_angle_deg)
-    behind = np.deg2rad(config.agent_behind_angle_deg)
+    time, which = np.divmod(flat, num_offsets)
+    angle = bearing(states[rows, time], tracks.pose[objects, time + offsets[which], :2])
+    risky_area = (
+        areas.multiple_lanes[rows, time]
+        | areas.non_drivable[rows, time]
+        | areas.rear_axle_in_intersection[rows, time]
+    )
+    violation = (angle < np.deg2rad(config.agent_ahead_angle_deg)) | (
+        risky_area & ~(angle > np.deg2rad(config.agent_behind_angle_deg))
+    )
+    moving = speeds[rows, time] >= config.ttc_stopped_speed_threshold
     ignored: list[set[int]] = [set() for _ in range(batch)]
-    for row, index, obj in zip(rows.tolist(), flat.tolist(), objects.tolist(), strict=True):
-        time, which = divmod(index, num_offsets)
-        if obj in ignored[row] or speeds[row, time] < config.ttc_stopped_speed_threshold:
+    for row, obj, move, bad in zip(
+        rows.tolist(), objects.tolist(), moving.tolist(), violation.tolist(), strict=True
+    ):
+        if obj in ignored[row] or not move:
             continue
-        angle = bearing(states[row, time], tracks.pose[obj, time + offsets[which], :2])
-        risky_area = (
-            areas.multiple_lanes[row, time]
-            or areas.non_drivable[row, time]
-            or areas.rear_axle_in_intersection[row, time]
-        )
-        if angle < ahead or (risky_area and not angle > behind):
+        if bad:
             scores[row] = 0.0
         else:
             ignored[row].add(obj)

@@ -8,9 +8,11 @@ tracker and scored with the EPDMS sub-metrics except EC; the best one wins.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import shapely
+from scipy.spatial import cKDTree
 
 from eval.scoring.config import ScoringConfig
 from eval.scoring.geometry import Tracks, constant_velocity_tracks, ego_coords, quads_intersect
@@ -26,6 +28,11 @@ class Path:
     headings: np.ndarray
     stations: np.ndarray
 
+    @cached_property
+    def tree(self) -> cKDTree:
+        """k-d tree over the path's vertices."""
+        return cKDTree(self.points)
+
     def interpolate(self, station: np.ndarray, offset: float | np.ndarray = 0.0) -> np.ndarray:
         """Poses (..., 3) at ``station`` [m], shifted ``offset`` [m] to the left."""
         station = np.clip(station, self.stations[0], self.stations[-1])
@@ -38,27 +45,43 @@ class Path:
         return np.stack([x, y, wrap_angle(heading)], axis=-1)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Station [m], signed lateral offset [m] (left +) and tangent heading of points (N, 2)."""
-        start, end = self.points[:-1], self.points[1:]
+        """Station [m], signed lateral offset [m] (left +) and tangent heading of points (N, 2).
+
+        The nearest vertex (k-d tree over the densely resampled path) selects the two
+        adjacent segments; the point is projected on the closer one.
+        """
+        count = len(self.points)
+        _, vertex = self.tree.query(points)
+        candidates = np.stack([np.clip(vertex - 1, 0, count - 2), np.clip(vertex, 0, count - 2)])
+        start, end = self.points[candidates], self.points[candidates + 1]  # (2, N, 2)
         seg = end - start
-        seg_len2 = np.maximum(np.sum(seg**2, axis=1), 1e-12)
-        rel = points[:, None, :] - start[None]
-        frac = np.clip(np.sum(rel * seg[None], axis=-1) / seg_len2, 0.0, 1.0)
-        nearest = start[None] + frac[..., None] * seg[None]
-        dist2 = np.sum((points[:, None, :] - nearest) ** 2, axis=-1)
-        best = np.argmin(dist2, axis=1)
+        seg_len2 = np.maximum(np.sum(seg**2, axis=-1), 1e-12)
+        rel = points[None] - start
+        frac = np.clip(np.sum(rel * seg, axis=-1) / seg_len2, 0.0, 1.0)
+        nearest = start + frac[..., None] * seg
+        dist2 = np.sum((points[None] - nearest) ** 2, axis=-1)
+        pick = np.argmin(dist2, axis=0)
         rows = np.arange(len(points))
-        station = self.stations[best] + frac[rows, best] * np.sqrt(seg_len2[best])
-        cross = seg[best, 0] * rel[rows, best, 1] - seg[best, 1] * rel[rows, best, 0]
-        lateral = np.sign(cross) * np.sqrt(dist2[rows, best])
-        return station, lateral, np.arctan2(seg[best, 1], seg[best, 0])
+        index = candidates[pick, rows]
+        seg, rel, frac = seg[pick, rows], rel[pick, rows], frac[pick, rows]
+        station = self.stations[index] + frac * np.sqrt(seg_len2[pick, rows])
+        cross = seg[:, 0] * rel[:, 1] - seg[:, 1] * rel[:, 0]
+        lateral = np.sign(cross) * np.sqrt(dist2[pick, rows])
+        return station, lateral, np.arctan2(seg[:, 1], seg[:, 0])
 
 
-def make_path(polyline: np.ndarray, resolution: float) -> Path:
-    """Resample a polyline (M, 2) every ``resolution`` metres."""
+def make_path(
+    polyline: np.ndarray,
+    resolution: float,
+    start: float = 0.0,
+    stop: float = np.inf,
+) -> Path:
+    """Resample a polyline (M, 2) every ``resolution`` metres between stations start/stop."""
     line = shapely.LineString(polyline)
-    stations = np.arange(0.0, line.length, resolution)
-    stations = np.append(stations, line.length)
+    stop = min(stop, line.length)
+    start = min(max(start, 0.0), stop)
+    stations = np.arange(start, stop, resolution)
+    stations = np.append(stations, stop)
     points = shapely.get_coordinates(shapely.line_interpolate_point(line, stations))
     delta = np.diff(points, axis=0)
     headings = np.arctan2(delta[:, 1], delta[:, 0])
@@ -239,7 +262,11 @@ def pdm_closed_proposals(
         dtype=bool,
     )
     red_polygons = list(np.asarray(context.light_polygons, dtype=object)[keep_light])
-    path = make_path(route_centerline, config.pdm_path_resolution)
+    # Only the stretch of route the proposals can reach within the horizon matters.
+    current = float(shapely.line_locate_point(
+        shapely.LineString(route_centerline), shapely.Point(start_state[:2])))
+    reach = (max(float(start_state[State.VX]), speed_limit) + 2.0) * config.pdm_horizon + 50.0
+    path = make_path(route_centerline, config.pdm_path_resolution, current - 10.0, current + reach)
     stations = idm_stations(path, start_state, forecast, red_polygons, speed_limit, config)
     offsets = np.repeat(np.asarray(config.pdm_lateral_offsets), len(config.pdm_speed_fractions))
     poses = path.interpolate(stations, offsets[:, None])

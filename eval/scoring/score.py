@@ -79,7 +79,7 @@ def history_states(ego: EgoHistory, config: ScoringConfig) -> np.ndarray | None:
     times = np.arange(start, 0.0 - 1e-9, config.dt)[:-1]
     if len(times) == 0:
         return None
-    return np.stack([initial_state(ego, float(t)) for t in times])
+    return initial_state(ego, times)
 
 
 def _metrics(rows, index: int, ep: float, ec: float = math.nan) -> Metrics:

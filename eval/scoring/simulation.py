@@ -87,14 +87,19 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
     return out
 
 
-def initial_state(ego: EgoHistory, time: float = 0.0) -> np.ndarray:
-    """The ego state array (11,) at ``time`` [s] interpolated from the logged history.
+def initial_state(ego: EgoHistory, time: float | np.ndarray = 0.0) -> np.ndarray:
+    """Ego state array(s) at ``time`` [s] interpolated from the logged history.
 
     Pose interpolated with unwrapped heading, other fields linearly (as nuPlan's
     ``InterpolatedTrajectory``); yaw acceleration is the yaw rate's finite difference.
+    Returns (11,) for a scalar time, (N, 11) for an array of N times.
     """
+    query = np.atleast_1d(np.asarray(time, dtype=np.float64))
     times = np.asarray(ego.times, dtype=np.float64)
-    pose = interpolate_poses(times, np.asarray(ego.pose, np.float64)[None], np.array([time]))[0, 0]
+    if len(times) == 1:
+        pose = np.repeat(np.asarray(ego.pose, np.float64), len(query), axis=0)
+    else:
+        pose = interpolate_poses(times, np.asarray(ego.pose, np.float64)[None], query)[0]
     linear = np.concatenate(
         [
             np.asarray(ego.velocity, np.float64),
@@ -104,18 +109,17 @@ def initial_state(ego: EgoHistory, time: float = 0.0) -> np.ndarray:
         ],
         axis=-1,
     )
-    values = np.array([np.interp(time, times, column) for column in linear.T])
-    state = np.zeros(NUM_STATE)
-    state[[State.X, State.Y, State.HEADING]] = pose
-    state[[State.VX, State.VY]] = values[0:2]
-    state[[State.AX, State.AY]] = values[2:4]
-    state[State.STEER] = values[4]
-    state[State.YAW_RATE] = values[5]
+    values = np.stack([np.interp(query, times, column) for column in linear.T], axis=-1)
+    state = np.zeros((len(query), NUM_STATE))
+    state[:, [State.X, State.Y, State.HEADING]] = pose
+    state[:, [State.VX, State.VY]] = values[:, 0:2]
+    state[:, [State.AX, State.AY]] = values[:, 2:4]
+    state[:, State.STEER] = values[:, 4]
+    state[:, State.YAW_RATE] = values[:, 5]
     if len(times) > 1:
-        state[State.YAW_ACCEL] = np.interp(
-            time, times[1:], np.diff(np.asarray(ego.yaw_rate, np.float64)) / np.diff(times)
-        )
-    return state
+        yaw_accel = np.diff(np.asarray(ego.yaw_rate, np.float64)) / np.diff(times)
+        state[:, State.YAW_ACCEL] = np.interp(query, times[1:], yaw_accel)
+    return state[0] if np.ndim(time) == 0 else state
 
 
 def plan_to_reference(
