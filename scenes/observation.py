@@ -158,6 +158,9 @@ def render_observation(
     if len(agent_boxes):
         local_boxes = np.asarray(agent_boxes, dtype=np.float64).copy()
         local_boxes[:, :3] = to_frame(local_boxes[:, :3], pose)
+        # Boxes wholly out of sensor range can neither be seen nor hide anything seen.
+        reach = config.range_m + 0.5 * np.hypot(local_boxes[:, 3], local_boxes[:, 4])
+        local_boxes = local_boxes[np.linalg.norm(local_boxes[:, :2] - sensor, axis=1) <= reach]
         hit, inside = first_hits(sensor, local, local_boxes)
         rgb[hit >= 0] = UNSEEN_COLOUR
         rgb[inside] = VEHICLE_COLOUR
