@@ -96,17 +96,19 @@ def main() -> None:
     for scene, plan, previous in tokens[:3]:  # warm-up (caches, imports)
         score_token(scene, plan, previous_poses=previous)
 
-    rates, stage_totals = [], {}
+    rates, wall_rates, stage_totals = [], [], {}
     for _ in range(args.repeats):
         timings: dict[str, float] = {}
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         for scene, plan, previous in tokens:
             row = score_token(scene, plan, previous_poses=previous, timings=timings)
             if not row.valid:
                 raise SystemExit(f"benchmark token failed: {row.error}")
-        elapsed = time.perf_counter() - start
-        rates.append(len(tokens) / elapsed)
-        for name, value in timings.items():
+        cpu = time.process_time() - start_cpu
+        wall = time.perf_counter() - start
+        rates.append(len(tokens) / cpu)
+        wall_rates.append(len(tokens) / wall)
+        for name, value in timings.items():  # CPU seconds per stage
             stage_totals[name] = stage_totals.get(name, 0.0) + value
     gflops = matmul_gflops()
 
@@ -117,11 +119,13 @@ def main() -> None:
     print(f"scene: {scene0.objects.num_objects} objects, {polygons} map polygons, "
           f"1 red-light polygon, 15 PDM-Closed proposals + 3 simulated plans")
     total = sum(stage_totals.values())
-    print(f"{'stage':<14}{'ms/token':>10}{'share':>8}")
+    print(f"{'stage':<14}{'cpu ms/token':>13}{'share':>8}")
+    metrics = ["map_areas", "nc", "dac_ddc", "tlc", "ep", "ttc", "lk", "hc"]
     groups = {
         "prepare": ["prepare"],
         "simulation": ["simulation"],
-        "reference": ["reference"],
+        "ref:proposals": ["reference_proposals"],
+        "ref:scoring": [f"reference_{m}" for m in metrics],
         "map areas": ["map_areas"],
         "NC": ["nc"],
         "DAC+DDC": ["dac_ddc"],
@@ -135,11 +139,13 @@ def main() -> None:
     per_token = len(tokens) * args.repeats
     for label, names in groups.items():
         value = sum(stage_totals.get(n, 0.0) for n in names)
-        print(f"{label:<14}{1e3 * value / per_token:>10.2f}{100 * value / total:>7.1f}%")
-    print("(metric rows: agent + PDM-Closed + human; the reference row also counts PDM-Closed's"
-          " own scoring of its 15 proposals)")
+        print(f"{label:<14}{1e3 * value / per_token:>13.2f}{100 * value / total:>7.1f}%")
+    print("(ref:* = PDM-Closed: building its 15 proposals, and scoring them; the metric rows"
+          " below score agent + PDM-Closed's choice + human together; simulation covers all"
+          " 18 plans in one batch)")
     median = float(np.median(rates))
-    print(f"summary: {median:.1f} tokens/s per core (median of {args.repeats}), "
+    print(f"wall clock: {np.median(wall_rates):.1f} tokens/s (shared machine, see load)")
+    print(f"summary: {median:.1f} tokens/s per core (CPU time, median of {args.repeats}), "
           f"{1e3 / median:.1f} ms/token, {median / TARGET_TOKENS_PER_SECOND:.2f}x the "
           f"{TARGET_TOKENS_PER_SECOND:.0f} tokens/s target")
 

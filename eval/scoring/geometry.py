@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -44,7 +45,7 @@ class Tracks:
         """(A, S) speed [m/s]."""
         return np.hypot(self.velocity[..., 0], self.velocity[..., 1])
 
-    @property
+    @cached_property
     def corners(self) -> np.ndarray:
         """(A, S, 4, 2) box corners: front-left, rear-left, rear-right, front-right."""
         return box_corners(self.pose, self.size[:, None, 0], self.size[:, None, 1])
@@ -170,18 +171,17 @@ def constant_velocity_tracks(tracks: Tracks, num_steps: int, dt: float) -> Track
 def quads_intersect(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """Do convex quadrilaterals (rectangles) intersect, touching included?
 
-    Separating-axis test on the edge normals of both. Args broadcast: (..., 4, 2) each.
-    Returns bool (...).
+    Separating-axis test on the edge normals of both. Args: (N, 4, 2) each.
+    Returns bool (N,).
     """
-    separated = np.zeros(np.broadcast_shapes(first.shape[:-2], second.shape[:-2]), dtype=bool)
-    for quad in (first, second):
-        for edge in range(2):
-            axis = quad[..., edge + 1, :] - quad[..., edge, :]
-            normal = np.stack([-axis[..., 1], axis[..., 0]], axis=-1)[..., None, :]
-            proj_a = np.sum(first * normal, axis=-1)
-            proj_b = np.sum(second * normal, axis=-1)
-            separated |= (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
-    return ~separated
+    edges = np.concatenate(
+        [first[:, 1:3] - first[:, 0:2], second[:, 1:3] - second[:, 0:2]], axis=1
+    )  # (N, 4 axes, 2)
+    normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)
+    proj_a = np.einsum("nci,nai->nac", first, normals)  # (N, axes, corners)
+    proj_b = np.einsum("nci,nai->nac", second, normals)
+    separated = (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
+    return ~separated.any(axis=1)
 
 
 def candidate_pairs(
@@ -199,27 +199,23 @@ def candidate_pairs(
     empty = np.zeros(0, dtype=int)
     if object_corners.shape[0] == 0:
         return empty, empty, empty
-    # Objects whose boxes never come near any ego box are dropped first (cheap bounds).
-    ego_low = ego_corners.min(axis=(0, 1, 2))
-    ego_high = ego_corners.max(axis=(0, 1, 2))
-    obj_low = np.where(object_valid[..., None, None], object_corners, np.inf).min(axis=(1, 2))
-    obj_high = np.where(object_valid[..., None, None], object_corners, -np.inf).max(axis=(1, 2))
-    near = np.all((obj_low <= ego_high) & (obj_high >= ego_low), axis=1)
+    ego_low, ego_high = ego_corners.min(axis=2), ego_corners.max(axis=2)  # (B, S, 2)
+    obj_low = np.where(object_valid[..., None], object_corners.min(axis=2), np.inf)
+    obj_high = np.where(object_valid[..., None], object_corners.max(axis=2), -np.inf)
+    # Objects whose boxes never come near any ego box are dropped first.
+    sweep_low, sweep_high = ego_low.min(axis=(0, 1)), ego_high.max(axis=(0, 1))
+    near = np.all((obj_low.min(axis=1) <= sweep_high) & (obj_high.max(axis=1) >= sweep_low), 1)
     keep = np.nonzero(near)[0]
     if len(keep) == 0:
         return empty, empty, empty
-    object_corners, object_valid = object_corners[keep], object_valid[keep]
-    ego_centre = ego_corners.mean(axis=-2)  # (B, S, 2)
-    ego_radius = np.linalg.norm(ego_corners[..., 0, :] - ego_centre, axis=-1)
-    obj_centre = object_corners.mean(axis=-2)  # (A, S, 2)
-    obj_radius = np.linalg.norm(object_corners[..., 0, :] - obj_centre, axis=-1)
-    dx = ego_centre[:, None, :, 0] - obj_centre[None, :, :, 0]  # (B, A, S)
-    dy = ego_centre[:, None, :, 1] - obj_centre[None, :, :, 1]
-    reach = ego_radius[:, None] + obj_radius[None]
-    close = (dx * dx + dy * dy <= reach * reach) & object_valid[None]
+    obj_low, obj_high = obj_low[keep], obj_high[keep]
+    # Axis-aligned bounding boxes overlap (B, A, S), then the exact test on those pairs.
+    close = np.all(
+        (ego_low[:, None] <= obj_high[None]) & (ego_high[:, None] >= obj_low[None]), axis=-1
+    )
     rows, objs, steps = np.nonzero(close)
     if len(rows):
-        hit = quads_intersect(ego_corners[rows, steps], object_corners[objs, steps])
+        hit = quads_intersect(ego_corners[rows, steps], object_corners[keep[objs], steps])
         rows, objs, steps = rows[hit], objs[hit], steps[hit]
     order = np.lexsort((objs, rows, steps))
     return rows[order], steps[order], keep[objs[order]]

@@ -8,7 +8,7 @@ boundary is outside), as shapely's ``within``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from time import perf_counter
+from time import process_time
 
 import numpy as np
 import shapely
@@ -418,20 +418,22 @@ def evaluate_rows(
     history: np.ndarray | None,
     config: ScoringConfig,
     timings: dict[str, float] | None = None,
+    prefix: str = "",
 ) -> RowMetrics:
     """All per-row sub-metrics of simulated states (B, T, 11).
 
     ``tracks`` and ``red`` must cover the T steps; ``history`` (H, 11) are the logged
-    states before t = 0 used by HC. ``timings`` (optional) accumulates seconds per stage.
+    states before t = 0 used by HC. ``timings`` (optional) accumulates seconds per stage
+    under ``prefix + stage``.
     """
 
     def tick(name: str, start: float) -> float:
-        now = perf_counter()
+        now = process_time()
         if timings is not None:
-            timings[name] = timings.get(name, 0.0) + now - start
+            timings[prefix + name] = timings.get(prefix + name, 0.0) + now - start
         return now
 
-    start = perf_counter()
+    start = process_time()
     coords = ego_coords(states, config.vehicle)
     areas = ego_areas(states, coords, context)
     start = tick("map_areas", start)

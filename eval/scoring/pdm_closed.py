@@ -250,7 +250,8 @@ def pdm_closed_proposals(
     # Objects already touching the ego at t = 0 are ignored (PDM's collided tracks).
     ego_box = ego_coords(start_state, config.vehicle)[:4]
     if forecast.pose.shape[0]:
-        touching = quads_intersect(ego_box[None], forecast.corners[:, 0])
+        object_boxes = forecast.corners[:, 0]
+        touching = quads_intersect(np.broadcast_to(ego_box, object_boxes.shape), object_boxes)
         forecast = _subset(forecast, ~touching)
     # Red lights the ego is already inside are ignored too.
     ego_polygon = shapely.Polygon(ego_box)
@@ -281,9 +282,15 @@ def select_proposal(
     history: np.ndarray | None,
     context: MapContext,
     config: ScoringConfig,
+    timings: dict[str, float] | None = None,
 ) -> PdmClosedResult:
-    """Score the simulated proposals (15, S, 11) (EPDMS without EC) and pick the best."""
-    rows = evaluate_rows(states, context, proposals.forecast, proposals.red, history, config)
+    """Score the simulated proposals (15, S, 11) (EPDMS without EC) and pick the best.
+
+    ``timings`` (optional) accumulates seconds per metric under "reference_<metric>".
+    """
+    rows = evaluate_rows(
+        states, context, proposals.forecast, proposals.red, history, config, timings, "reference_"
+    )
     ep = ego_progress(rows.progress, rows.multiplier, config)
     weights = (
         config.progress_weight,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from time import perf_counter
+from time import process_time
 
 import numpy as np
 from tqdm import tqdm
@@ -97,7 +97,7 @@ def _metrics(rows, index: int, ep: float, ec: float = math.nan) -> Metrics:
 
 
 def _tick(timings: dict[str, float] | None, name: str, start: float) -> float:
-    now = perf_counter()
+    now = process_time()
     if timings is not None:
         timings[name] = timings.get(name, 0.0) + now - start
     return now
@@ -111,7 +111,7 @@ def _score(
     context: MapContext | None,
     timings: dict[str, float] | None,
 ) -> TokenScore:
-    clock = perf_counter()
+    clock = process_time()
     validate_scene(scene, config.horizon)
     poses = validate_poses("poses", poses, config.num_plan_poses)
     if previous_poses is not None:
@@ -133,7 +133,7 @@ def _score(
         red[:, 0],
         config,
     )
-    clock = _tick(timings, "reference", clock)
+    clock = _tick(timings, "reference_proposals", clock)
 
     # One batched simulation: PDM-Closed's 15 proposals (5 s), then the agent, the
     # human and (for EC) the agent's previous plan (4 s each).
@@ -161,13 +161,12 @@ def _score(
     )
     pdm_states, states = simulate(all_starts, [proposals.poses, references], config)
     clock = _tick(timings, "simulation", clock)
-    chosen = select_proposal(proposals, pdm_states, history, context, config)
+    chosen = select_proposal(proposals, pdm_states, history, context, config, timings)
     # The reference row is the selected proposal's simulated first 4 s.
     states = np.concatenate([chosen.states[chosen.best : chosen.best + 1, :steps], states])
-    clock = _tick(timings, "reference", clock)
 
     rows = evaluate_rows(states[:3], context, tracks, red, history, config, timings)
-    clock = perf_counter()
+    clock = process_time()
     pair = ego_progress(rows.progress[:2], rows.multiplier[:2], config)
     human_ep = ego_progress(rows.progress[2:3], rows.multiplier[2:3], config)[0]
     ec = math.nan
