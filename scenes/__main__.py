@@ -64,6 +64,7 @@ def _build_bank(args: argparse.Namespace) -> int:
         encoder_name=encode.name,
         renderer_name=render.name,
         map_name=name,
+        network=str(args.network),
         directory=args.out,
         overwrite=args.overwrite,
         progress=not args.quiet,

@@ -76,7 +76,7 @@ def _forward(weights: EncoderWeights, images: jax.Array) -> jax.Array:
     return out / jnp.maximum(jnp.linalg.norm(out, axis=-1, keepdims=True), jnp.float32(1e-6))
 
 
-def make_encoder(*, dim: int = EMBEDDING_DIM, batch_size: int = 256):
+def make_encoder(*, dim: int = EMBEDDING_DIM, batch_size: int = 64):
     """Encoder for the memory bank: encode(images uint8 [n, H, W, 3]) -> float32 [n, dim],
     L2-normalised. Jitted JAX on CPU (any H, W >= 16; one compile per image shape).
     `encode.name` records the version and dim for the bank's manifest."""

@@ -213,3 +213,26 @@ def test_memory_bank_build_with_street_views(tmp_path):
     node = 5
     pose = np.array([[*bank.node_xy[node], float(bank.node_heading[node])]])
     np.testing.assert_allclose(values[node], encode(render(pose))[0], rtol=1e-4, atol=1e-5)
+
+
+def test_memory_bank_cli_with_scenes_plugins(tmp_path, capsys):
+    from memory_bank.cli import main as bank_main
+
+    network = netgenerate(tmp_path, "grid", seed=0, grid_number=2, grid_length=60.0)
+    status = bank_main(
+        [
+            "build",
+            "--network",
+            str(network),
+            "--out",
+            str(tmp_path / "bank"),
+            "--renderer",
+            "scenes.street_view:make_renderer",
+            "--encoder",
+            "scenes.encoder:make_encoder",
+            "--quiet",
+        ]
+    )
+    assert status == 0, capsys.readouterr().err
+    bank = MemoryBank.load(tmp_path / "bank")
+    assert bank.dim == 768 and bank.num_nodes > 20
