@@ -109,9 +109,11 @@ def test_closed_form_lateral_lqr_equals_the_explicit_matrix_products() -> None:
         reference_velocity = state[State.VX] + rng.normal()
         curvature = rng.normal(size=CONFIG.tracking_horizon) * 0.02
         accel, steer_rate = _track(
-            state[None], target[None, :2],
-            np.array([[np.cos(target[2]), np.sin(target[2]), target[2]]]),
-            np.array([reference_velocity]), (curvature @ weights.T)[None], CONFIG)
+            tuple(state[[i]] for i in (State.X, State.Y, State.HEADING)),
+            state[[State.VX]], state[[State.STEER]],
+            tuple(np.array([v]) for v in (*target[:2], np.cos(target[2]), np.sin(target[2]),
+                                          target[2])),
+            np.array([reference_velocity]), tuple((curvature @ weights.T)[:, None]), CONFIG)
         expected_accel = -10.0 * (state[State.VX] - reference_velocity) / 11.0
         assert accel[0] == pytest.approx(expected_accel)
         expected = _explicit_lateral_command(
@@ -120,10 +122,10 @@ def test_closed_form_lateral_lqr_equals_the_explicit_matrix_products() -> None:
 
 
 def test_stopping_controller_below_the_stopping_speed() -> None:
-    state = start_state(0.15)
+    zero = np.zeros(1)
     accel, steer_rate = _track(
-        state[None], np.zeros((1, 2)), np.array([[1.0, 0.0, 0.0]]), np.array([0.1]),
-        np.zeros((1, 5)), CONFIG)
+        (zero, zero, zero), np.array([0.15]), zero, (zero, zero, np.ones(1), zero, zero),
+        np.array([0.1]), (zero,) * 5, CONFIG)
     assert accel[0] == pytest.approx(-0.5 * (0.15 - 0.1))
     assert steer_rate[0] == 0.0
 

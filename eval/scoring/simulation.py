@@ -35,6 +35,7 @@ class State(IntEnum):
 
 
 NUM_STATE = len(State)
+TWO_PI = 2.0 * np.pi
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -221,101 +222,74 @@ def _horizon_sums(horizon: int) -> tuple[np.ndarray, tuple[float, ...]]:
 
 
 def _track(
-    states: np.ndarray,
-    target_xy: np.ndarray,
-    target_cos_sin_heading: np.ndarray,
+    pose: tuple[np.ndarray, np.ndarray, np.ndarray],
+    speed: np.ndarray,
+    steer: np.ndarray,
+    target: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     reference_velocity: np.ndarray,
-    curvature_dots: np.ndarray,
+    curvature_dots: tuple[np.ndarray, ...],
     config: ScoringConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One LQR step for a batch (``batch_lqr.py`` with the horizon product in closed form).
 
     Args:
-        states: (B, 11) current states.
-        target_xy: (B, 2) reference position at the current step.
-        target_cos_sin_heading: (B, 3) cos, sin and heading of the reference pose.
+        pose: x, y [m], heading [rad] of the rear axle, each (B,).
+        speed: (B,) longitudinal speed [m/s]; steer: (B,) steering angle [rad].
+        target: reference x, y, cos(heading), sin(heading), heading at this step, each (B,).
         reference_velocity: (B,) profile velocity ``tracking_horizon`` steps ahead.
-        curvature_dots: (B, 5) the horizon's curvature window dotted with
-            ``_horizon_sums`` weights.
+        curvature_dots: five (B,) arrays, the horizon's curvature window dotted with
+            the ``_horizon_sums`` weights.
     Returns:
         acceleration (B,) [m/s^2] and steering-rate (B,) [rad/s] commands.
     """
     dt, horizon = config.dt, config.tracking_horizon
     wheel_base = config.vehicle.wheel_base
     _, (s1, s2, half_1, half_2, t1, t12, t2) = _horizon_sums(horizon)
-    dx = states[:, State.X] - target_xy[:, 0]
-    dy = states[:, State.Y] - target_xy[:, 1]
-    cos, sin = target_cos_sin_heading[:, 0], target_cos_sin_heading[:, 1]
-    lateral_error = -dx * sin + dy * cos
-    heading_error = wrap_angle(states[:, State.HEADING] - target_cos_sin_heading[:, 2])
-    steer = states[:, State.STEER]
-    v = states[:, State.VX]
+    x, y, heading = pose
+    target_x, target_y, cos, sin, target_heading = target
+    dx, dy = x - target_x, y - target_y
+    lateral_error = dy * cos - dx * sin
+    heading_error = (heading - target_heading + np.pi) % TWO_PI - np.pi
+    v = speed
 
     stop = (reference_velocity <= config.stopping_velocity) & (v <= config.stopping_velocity)
     gain_b = horizon * dt  # velocity after the horizon = v + (H dt) a
-    accel = -(gain_b * config.q_longitudinal * (v - reference_velocity)) / (
+    gain = gain_b * config.q_longitudinal / (
         gain_b * config.q_longitudinal * gain_b + config.r_longitudinal
     )
-    alpha = np.where(stop, -config.stopping_proportional_gain * (v - reference_velocity), accel)
+    velocity_error = v - reference_velocity
+    alpha = np.where(
+        stop, -config.stopping_proportional_gain * velocity_error, -gain * velocity_error
+    )
 
+    # Lateral LQR: the horizon's product of the unipotent step matrices
+    # M_k = I + a_k E01 + b_k E12 (a_k = v_k dt, b_k = a_k / L, v_k = v + alpha k dt)
+    # with heading affine terms c_k = -a_k kappa_k and input e2 dt per step, in closed form.
     ad = alpha * dt
+    vv, vad, adad = v * v, v * ad, ad * ad
     sum_a = dt * (horizon * v + ad * s1)
     sum_b = sum_a / wheel_base
     sum_kb = dt / wheel_base * (v * s1 + ad * s2)
-    sum_a_bbefore = dt**2 / wheel_base * (v * v * s1 + v * ad * (half_1 + s2) + ad * ad * half_2)
-    sum_a_kbbefore = dt**2 / wheel_base * (v * v * t1 + v * ad * t12 + ad * ad * t2)
-    k_one, k_j, k_n, k_mjn, k_jm = curvature_dots.T
+    scale = dt**2 / wheel_base
+    sum_a_bbefore = scale * (vv * s1 + vad * (half_1 + s2) + adad * half_2)
+    sum_a_kbbefore = scale * (vv * t1 + vad * t12 + adad * t2)
+    k_one, k_j, k_n, k_mjn, k_jm = curvature_dots
     sum_c = -dt * (v * k_one + ad * k_j)
-    sum_a_cbefore = -(dt**2) * (v * v * k_n + v * ad * k_mjn + ad * ad * k_jm)
+    sum_a_cbefore = -(dt**2) * (vv * k_n + vad * k_mjn + adad * k_jm)
 
     error_lateral = lateral_error + heading_error * sum_a + steer * sum_a_bbefore + sum_a_cbefore
-    error_heading = wrap_angle(heading_error + steer * sum_b + sum_c)
-    error_steer = wrap_angle(steer)
+    error_heading = (heading_error + steer * sum_b + sum_c + np.pi) % TWO_PI - np.pi
     gain_lateral = dt * sum_a_kbbefore
     gain_heading = dt * sum_kb
     gain_steer = horizon * dt
     q0, q1, q2 = config.q_lateral
-    numerator = (
-        gain_lateral * q0 * error_lateral
-        + gain_heading * q1 * error_heading
-        + gain_steer * q2 * error_steer
-    )
-    denominator = q0 * gain_lateral**2 + q1 * gain_heading**2 + q2 * gain_steer**2
-    steering_rate = np.where(stop, 0.0, -numerator / (denominator + config.r_lateral))
+    numerator = gain_lateral * q0 * error_lateral + gain_heading * q1 * error_heading
+    denominator = q0 * gain_lateral**2 + q1 * gain_heading**2 + config.r_lateral
+    if q2:  # NAVSIM's weight on the steering state is 0
+        numerator = numerator + gain_steer * q2 * ((steer + np.pi) % TWO_PI - np.pi)
+        denominator = denominator + q2 * gain_steer**2
+    steering_rate = np.where(stop, 0.0, -numerator / denominator)
     return alpha, steering_rate
-
-
-def _propagate(
-    states: np.ndarray, accel_cmd: np.ndarray, steer_rate_cmd: np.ndarray, config: ScoringConfig
-) -> np.ndarray:
-    """Kinematic bicycle step with first-order actuator lags: (B, 11) -> (B, 11)."""
-    dt = config.dt
-    accel = states[:, State.AX] + dt / (dt + config.accel_time_constant) * (
-        accel_cmd - states[:, State.AX]
-    )
-    old_steer = states[:, State.STEER]
-    steer = old_steer + dt / (dt + config.steering_time_constant) * (dt * steer_rate_cmd)
-    steer_rate = (steer - old_steer) / dt
-
-    velocity, heading = states[:, State.VX], states[:, State.HEADING]
-    out = np.zeros_like(states)
-    out[:, State.X] = states[:, State.X] + dt * velocity * np.cos(heading)
-    out[:, State.Y] = states[:, State.Y] + dt * velocity * np.sin(heading)
-    # Position and heading advance with the old speed and steering (NAVSIM's order).
-    out[:, State.HEADING] = wrap_angle(
-        heading + dt * velocity * np.tan(old_steer) / config.vehicle.wheel_base
-    )
-    out[:, State.VX] = velocity + dt * accel
-    out[:, State.STEER] = np.clip(
-        old_steer + dt * steer_rate, -config.max_steering_angle, config.max_steering_angle
-    )
-    out[:, State.YAW_RATE] = (
-        out[:, State.VX] * np.tan(out[:, State.STEER]) / config.vehicle.wheel_base
-    )
-    out[:, State.YAW_ACCEL] = (out[:, State.YAW_RATE] - states[:, State.YAW_RATE]) / dt
-    out[:, State.AX] = accel
-    out[:, State.STEER_RATE] = steer_rate
-    return out
 
 
 def simulate(
@@ -363,21 +337,48 @@ def simulate(
     rows = np.arange(batch)[None, :]
     reference_velocity = velocity_profile[rows, reference_index]  # (S, B)
     curvature_dots = curvature_profile[rows[:, :, None], window] @ weights.T  # (S, B, 5)
-    heading = poses[:, :, 2]
-    targets = np.stack([np.cos(heading), np.sin(heading), heading], axis=-1)
+    heading = poses[:, :, 2].T.copy()  # (T, B)
+    target_x, target_y = poses[:, :, 0].T.copy(), poses[:, :, 1].T.copy()
+    target_cos, target_sin = np.cos(heading), np.sin(heading)
+    dots = curvature_dots.transpose(2, 0, 1).copy()  # (5, S, B)
 
-    out = np.zeros((batch, steps, NUM_STATE))
-    out[:, 0] = starts
+    dt, wheel_base = config.dt, config.vehicle.wheel_base
+    accel_lag = dt / (dt + config.accel_time_constant)
+    steer_lag = dt / (dt + config.steering_time_constant)
+    max_steer = config.max_steering_angle
+    columns = np.zeros((NUM_STATE, steps, batch))
+    columns[:, 0] = starts.T
+    x, y, h = (columns[i, 0].copy() for i in (State.X, State.Y, State.HEADING))
+    v, a = columns[State.VX, 0].copy(), columns[State.AX, 0].copy()
+    steer, yaw_rate = columns[State.STEER, 0].copy(), columns[State.YAW_RATE, 0].copy()
     for step in range(steps - 1):
-        accel, steer_rate = _track(
-            out[:, step],
-            poses[:, step, :2],
-            targets[:, step],
+        command, steer_command = _track(
+            (x, y, h),
+            v,
+            steer,
+            (target_x[step], target_y[step], target_cos[step], target_sin[step], heading[step]),
             reference_velocity[step],
-            curvature_dots[step],
+            tuple(dots[:, step]),
             config,
         )
-        out[:, step + 1] = _propagate(out[:, step], accel, steer_rate, config)
+        # Kinematic bicycle with first-order actuator lags (batch_kinematic_bicycle.py):
+        # position and heading advance with the old speed and steering, then v += a dt.
+        a = a + accel_lag * (command - a)
+        steer_rate = steer_lag * steer_command
+        travel = dt * v
+        x, y = x + travel * np.cos(h), y + travel * np.sin(h)
+        h = (h + travel * np.tan(steer) / wheel_base + np.pi) % TWO_PI - np.pi
+        v = v + dt * a
+        steer = np.clip(steer + dt * steer_rate, -max_steer, max_steer)
+        new_yaw_rate = v * np.tan(steer) / wheel_base
+        column = columns[:, step + 1]
+        column[State.X], column[State.Y], column[State.HEADING] = x, y, h
+        column[State.VX], column[State.AX], column[State.STEER] = v, a, steer
+        column[State.STEER_RATE] = steer_rate
+        column[State.YAW_RATE] = new_yaw_rate
+        column[State.YAW_ACCEL] = (new_yaw_rate - yaw_rate) / dt
+        yaw_rate = new_yaw_rate
+    out = columns.transpose(2, 1, 0).copy()
 
     results, row = [], 0
     for group in references:
