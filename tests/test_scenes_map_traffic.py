@@ -291,3 +291,12 @@ def test_perturbed_start(turns, roadmap):
     np.testing.assert_array_equal(moved.agent_boxes, base.agent_boxes)
     with pytest.raises(ValueError, match="not logged"):
         make_token(turns, roadmap, 0, 44.0, config)
+
+
+def test_vehicle_box_matches_the_scorer():
+    # scenes may not import eval (package rules): the Pacifica box lives in both, kept equal.
+    from eval.scoring.config import VehicleConfig
+
+    scorer = VehicleConfig()
+    for name in ("width", "front_length", "rear_length", "rear_axle_to_center", "wheel_base"):
+        assert getattr(PACIFICA, name) == getattr(scorer, name), name
