@@ -1,0 +1,204 @@
+"""Experiment configuration: frozen dataclasses, loaded from `train/configs/*.py` files.
+
+A config file defines `get_config(size: str) -> TrainConfig`; the command line names it as
+`path/to/config.py` or `path/to/config.py:size` (big_vision style). The resolved config is
+written next to the checkpoints as `config.json`, which is how a trained planner is rebuilt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+SIZES = ("tiny", "demo", "full")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """The latent-TransFuser-like planner (see `train.planners.ltf`).
+
+    width: token width D. encoder_channels: output channels of the stride-2 conv stages of
+    the image encoder; the last stage's map is average-pooled to `token_grid x token_grid`
+    tokens. decoder_layers / decoder_heads: the trajectory decoder. num_poses: 8 poses at
+    0.5 s steps (NAVSIM, 4 s horizon). use_priors=False is the baseline; with True the
+    memory augmentation module (hyper-parameters in `TrainConfig.module`) edits the tokens.
+    """
+
+    width: int = 256
+    encoder_channels: tuple[int, ...] = (32, 64, 128, 256)
+    token_grid: int = 8
+    decoder_layers: int = 3
+    decoder_heads: int = 8
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+    num_poses: int = 8
+    use_priors: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Input pipeline: retrieval and batching.
+
+    retrieval: "intention" (the paper's method) or "proximity" (Table 5 ablation).
+    num_priors: N bins of 5 m (RETRIEVAL.md: N = 20, 100 m look-ahead).
+    batch_size: global batch, split evenly over `jax.devices()`.
+    prefetch: batches built ahead in a background thread (0 = build in the loop).
+    image_shape: (H, W) pixels of the onboard raster; set from the split at training time.
+    prior_dim: Dm of the bank's embeddings; set from the bank at training time.
+    """
+
+    retrieval: str = "intention"
+    num_priors: int = 20
+    batch_size: int = 64
+    prefetch: int = 2
+    image_shape: tuple[int, ...] = (64, 64)
+    prior_dim: int = 768
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with linear warmup then cosine decay to `end_factor * learning_rate`."""
+
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    total_steps: int = 2000
+    end_factor: float = 0.01
+    grad_clip_norm: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrofitConfig:
+    """Retrofit mode: start from a trained baseline, freeze it, train only the module.
+
+    base_workdir: the baseline run's workdir (its latest checkpoint is loaded).
+    train_decoder: also train the trajectory decoder (the encoder stays frozen).
+    """
+
+    base_workdir: str = ""
+    train_decoder: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One experiment. `module` holds keyword overrides of `prioreye_jax.Config` (its width
+    `dim` follows `planner.width`, its `prior_dim` follows `data.prior_dim`).
+
+    log_every: steps per logged row (metrics averaged over them). checkpoint_every: steps
+    between orbax saves (the last step is always saved). eval_every: steps between
+    validation passes over `eval_batches` batches of a validation split (0 = never).
+    fast_compile: compile with XLA's backend optimisation level 0: several times faster
+    compiles, slower steps; for tiny runs (tests), where compiling dominates.
+    """
+
+    name: str = "prioreye"
+    size: str = "demo"
+    seed: int = 0
+    planner: PlannerConfig = PlannerConfig()
+    module: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    data: DataConfig = DataConfig()
+    optim: OptimConfig = OptimConfig()
+    retrofit: RetrofitConfig | None = None
+    log_every: int = 10
+    checkpoint_every: int = 200
+    keep_checkpoints: int = 3
+    eval_every: int = 0
+    eval_batches: int = 4
+    fast_compile: bool = False
+
+
+def _from_value(kind: Any, value: Any) -> Any:
+    """Rebuild a typed value from its JSON form (tuples come back as lists)."""
+    origin = typing.get_origin(kind)
+    if origin in (types.UnionType, typing.Union):
+        if value is None:
+            return None
+        inner = [k for k in typing.get_args(kind) if k is not type(None)]
+        return _from_value(inner[0], value)
+    if dataclasses.is_dataclass(kind):
+        return from_dict(kind, value)
+    if origin is tuple:
+        (item, *_rest) = typing.get_args(kind)
+        return tuple(_from_value(item, v) for v in value)
+    if origin in (Mapping, dict) or kind in (Mapping, dict):
+        return dict(value)
+    return value
+
+
+def from_dict(cls: type, values: Mapping[str, Any]) -> Any:
+    """Build dataclass `cls` from a (JSON-decoded) mapping; unknown keys are an error."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no field(s) {unknown}; known fields: {sorted(names)}")
+    return cls(**{k: _from_value(hints[k], v) for k, v in values.items()})
+
+
+def to_dict(config: TrainConfig) -> dict[str, Any]:
+    """Plain-JSON form of a config."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def save_json(config: TrainConfig, path: str | Path) -> None:
+    """Write `config` as indented JSON."""
+    Path(path).write_text(json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
+
+
+def load_json(path: str | Path) -> TrainConfig:
+    """Read a config written by `save_json`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no config at {path}: is this a training workdir (train/main.py)?")
+    return from_dict(TrainConfig, json.loads(path.read_text()))
+
+
+def load_file(spec: str) -> TrainConfig:
+    """Load `path.py` or `path.py:size` and call its `get_config(size)`."""
+    path, _, size = spec.partition(":")
+    size = size or "demo"
+    if size not in SIZES:
+        raise ValueError(f"unknown size {size!r} in {spec!r}; use one of {SIZES}")
+    file = Path(path)
+    if not file.is_file() or file.suffix != ".py":
+        raise ValueError(f"config file {path!r} not found; pass e.g. train/configs/prioreye.py")
+    spec_obj = importlib.util.spec_from_file_location(f"_train_config_{file.stem}", file)
+    module = importlib.util.module_from_spec(spec_obj)
+    spec_obj.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ValueError(f"{path} defines no get_config(size)")
+    config = module.get_config(size)
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"{path}: get_config returned {type(config).__name__}, not TrainConfig")
+    return config
+
+
+def override(config: TrainConfig, assignment: str) -> TrainConfig:
+    """Apply one `dotted.key=value` override (value parsed as JSON, else kept as text).
+
+    Example: `override(config, "optim.total_steps=100")`.
+    """
+    key, sep, text = assignment.partition("=")
+    if not sep or not key:
+        raise ValueError(f"override {assignment!r} is not key=value (e.g. optim.total_steps=100)")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    values = to_dict(config)
+    node = values
+    *parents, leaf = key.split(".")
+    for part in parents:
+        if not isinstance(node.get(part), dict):
+            raise ValueError(f"override {key!r}: {part!r} is not a config section")
+        node = node[part]
+    if leaf not in node and not (parents and parents[-1] == "module"):
+        raise ValueError(f"override {key!r}: no field {leaf!r}; known: {sorted(node)}")
+    node[leaf] = value
+    return from_dict(TrainConfig, values)

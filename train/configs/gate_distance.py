@@ -1,0 +1,13 @@
+"""Ablation (Table 5, gate): G = sigmoid(f_g([S; S~; d])), distance only.
+
+Run: python train/main.py --config train/configs/gate_distance.py:demo --workdir runs/gate_d \
+       --split data/splits/train --bank data/banks/berlin
+Paper: 83.4 EPDMS.
+"""
+
+from train.config import TrainConfig
+from train.configs.common import experiment
+
+
+def get_config(size: str = "demo") -> TrainConfig:
+    return experiment("gate_distance", size, module={"gate_cosine": False})

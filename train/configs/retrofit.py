@@ -1,0 +1,19 @@
+"""Retrofit: add PriorEye to a trained baseline, freeze the baseline, train the module.
+
+Train the baseline first (train/configs/baseline.py, same size), then:
+Run: python train/main.py --config train/configs/retrofit.py[:tiny|demo|full] \
+       --workdir runs/retrofit --split data/splits/train --bank data/banks/berlin \
+       --set retrofit.base_workdir=runs/baseline [--set retrofit.train_decoder=true]
+Only the module's parameters change (plus the decoder's with train_decoder); the encoder
+stays bit-identical to the baseline's.
+"""
+
+import dataclasses
+
+from train.config import RetrofitConfig, TrainConfig
+from train.configs.common import experiment
+
+
+def get_config(size: str = "demo") -> TrainConfig:
+    config = experiment("retrofit", size)
+    return dataclasses.replace(config, retrofit=RetrofitConfig(base_workdir="runs/baseline"))

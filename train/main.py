@@ -1,0 +1,65 @@
+"""Train a planner with or without PriorEye priors (resumable).
+
+    python train/main.py --config train/configs/prioreye.py:demo --workdir runs/prioreye \
+        --split data/splits/train --bank data/banks/berlin [--val-split data/splits/val]
+
+Rerunning the same command resumes from the workdir's latest checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+# Run as a script, Python puts train/ itself first on sys.path, where its modules
+# (config, state, ...) would shadow top-level names; use the repository root instead.
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+if sys.path and pathlib.Path(sys.path[0]).resolve() == _ROOT / "train":
+    sys.path[0] = str(_ROOT)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="train/main.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", required=True,
+                   help="config file, optionally with a size: train/configs/prioreye.py:tiny "
+                        "(sizes tiny, demo, full; default demo)")
+    p.add_argument("--workdir", required=True,
+                   help="run directory: config.json, checkpoints/, metrics.csv/.jsonl, "
+                        "tensorboard/")
+    p.add_argument("--split", required=True, help="training split (python -m scenes generate)")
+    p.add_argument("--bank", help="memory bank directory (needed by configs with priors)")
+    p.add_argument("--val-split", help="validation split, evaluated every eval_every steps")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set optim.total_steps=100 "
+                        "--set seed=1 (repeatable)")
+    p.add_argument("--stop-at-step", type=int,
+                   help="end this run at that step without a final save (resume later)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    from train import config as config_lib
+    from train.trainer import train_and_evaluate
+
+    try:
+        config = config_lib.load_file(args.config)
+        for assignment in args.set:
+            config = config_lib.override(config, assignment)
+        result = train_and_evaluate(
+            config, args.workdir, split_dir=args.split, bank_dir=args.bank,
+            val_split_dir=args.val_split, stop_at_step=args.stop_at_step,
+            progress=not args.quiet,
+        )  # fmt: skip
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(f"{config.name}: step {result.step} in {args.workdir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""Training metrics to stdout, `metrics.csv`, `metrics.jsonl` and TensorBoard event files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pathlib
+from collections.abc import Mapping
+
+import numpy as np
+
+
+class MetricLog:
+    """Appends one row per `write(step, metrics)` to the run's CSV and JSONL logs and to
+    TensorBoard (`<workdir>/tensorboard`); a resumed run appends to the same files.
+
+    The CSV's columns are fixed by its first row (later rows with other keys keep those
+    columns; the JSONL keeps everything).
+    """
+
+    def __init__(self, workdir: str | pathlib.Path, *, tensorboard: bool = True) -> None:
+        self.directory = pathlib.Path(workdir)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.csv_path = self.directory / "metrics.csv"
+        self.jsonl_path = self.directory / "metrics.jsonl"
+        self._columns: list[str] | None = None
+        if self.csv_path.is_file() and self.csv_path.stat().st_size:
+            with open(self.csv_path, newline="") as handle:
+                self._columns = next(csv.reader(handle))
+        self._writer = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.directory / "tensorboard"))
+
+    def write(self, step: int, metrics: Mapping[str, float]) -> dict[str, float]:
+        """Log scalar `metrics` at `step`; returns the row written."""
+        row = {"step": int(step), **{k: float(np.asarray(v)) for k, v in metrics.items()}}
+        with open(self.jsonl_path, "a") as handle:
+            handle.write(json.dumps(row, sort_keys=True) + "\n")
+        new_file = self._columns is None
+        if new_file:
+            self._columns = list(row)
+        with open(self.csv_path, "a", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=self._columns, extrasaction="ignore")
+            if new_file:
+                writer.writeheader()
+            writer.writerow(row)
+        if self._writer is not None:
+            for name, value in row.items():
+                if name != "step" and math.isfinite(value):
+                    self._writer.add_scalar(name, value, global_step=int(step))
+            self._writer.flush()
+        return row
+
+    def close(self) -> None:
+        """Flush and close the TensorBoard writer."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+def read_jsonl(path: str | pathlib.Path) -> list[dict[str, float]]:
+    """The rows of a `metrics.jsonl` log."""
+    with open(path) as handle:
+        return [json.loads(line) for line in handle if line.strip()]
+
+
+def format_row(row: Mapping[str, float]) -> str:
+    """One stdout line: `step 120 | loss 0.4312 | ade 1.204 ...`."""
+    parts = [f"step {int(row['step'])}"]
+    parts += [f"{k} {v:.4g}" for k, v in row.items() if k != "step"]
+    return " | ".join(parts)

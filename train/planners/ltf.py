@@ -1,0 +1,138 @@
+"""A latent-TransFuser-like planner (the paper's LTF baseline), in Flax.
+
+Camera raster -> conv encoder -> 8x8 = 64 perception tokens, plus one ego-status token
+(velocity, acceleration, command one-hot), width D, learned positional embedding. With
+`use_priors` the memory augmentation module edits these 65 state tokens (the paper's
+integration point for LTF: "BEV features + ego-status"); a transformer decoder then lets a
+learned trajectory query attend to them and regresses 8 poses (x, y, heading).
+Baseline and +PriorEye differ only by that one module.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from train.config import PlannerConfig
+
+# TransFuser bounds the heading output with tanh * pi (navsim transfuser_model.py).
+_HEADING_SCALE = jnp.pi
+
+
+class ImageEncoder(nn.Module):
+    """Stride-2 conv stages then average pooling to a `grid x grid` token map.
+
+    images: uint8 [B, H, W, 3] -> tokens float32 [B, grid*grid, width].
+    """
+
+    channels: tuple[int, ...]
+    grid: int
+    width: int
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> jax.Array:
+        x = images.astype(jnp.float32) / 255.0 - 0.5
+        for i, ch in enumerate(self.channels):
+            x = nn.Conv(ch, (3, 3), strides=(2, 2), name=f"down{i}")(x)
+            # GroupNorm, not BatchNorm: a frozen baseline (retrofit) then has no batch
+            # statistics to keep consistent, and eval equals train-mode normalisation.
+            x = nn.GroupNorm(num_groups=min(8, ch), name=f"norm{i}")(x)
+            x = nn.relu(x)
+            x = nn.Conv(ch, (3, 3), name=f"conv{i}")(x)
+            x = nn.relu(x)
+        height, width = x.shape[1], x.shape[2]
+        if height % self.grid or width % self.grid:
+            raise ValueError(
+                f"encoder map {height}x{width} (image {images.shape[1]}x{images.shape[2]} after "
+                f"{len(self.channels)} stride-2 stages) is not divisible into a "
+                f"{self.grid}x{self.grid} token grid; change the image size or encoder_channels"
+            )
+        # Mean over each window by reshape (flax's avg_pool divides by an int, which strict
+        # dtype promotion rejects).
+        x = x.reshape(
+            x.shape[0], self.grid, height // self.grid, self.grid, width // self.grid, x.shape[-1]
+        ).mean(axis=(2, 4))
+        x = nn.Dense(self.width, name="to_tokens")(x)
+        return x.reshape(x.shape[0], self.grid * self.grid, self.width)
+
+
+class DecoderLayer(nn.Module):
+    """Pre-norm transformer decoder layer: self-attention over the queries, cross-attention
+    to the state tokens, MLP. queries [B, P, D], tokens [B, Q, D] -> [B, P, D]."""
+
+    heads: int
+    mlp_ratio: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, queries: jax.Array, tokens: jax.Array, *, train: bool) -> jax.Array:
+        width = queries.shape[-1]
+        attend = dict(num_heads=self.heads, dropout_rate=self.dropout, deterministic=not train)
+        y = nn.LayerNorm(name="norm_self")(queries)
+        queries = queries + nn.MultiHeadDotProductAttention(**attend, name="self_attn")(y, y)
+        y = nn.LayerNorm(name="norm_cross")(queries)
+        queries = queries + nn.MultiHeadDotProductAttention(**attend, name="cross_attn")(y, tokens)
+        y = nn.LayerNorm(name="norm_mlp")(queries)
+        y = nn.Dense(width * self.mlp_ratio, name="mlp_in")(y)
+        y = nn.Dropout(self.dropout, deterministic=not train)(nn.gelu(y))
+        return queries + nn.Dense(width, name="mlp_out")(y)
+
+
+class LatentTransFuser(nn.Module):
+    """The planner. `memory` is a `prioreye_jax.Config` when `config.use_priors`, else None.
+
+    __call__(observation uint8 [B,H,W,3], ego_status float32 [B,8],
+             priors: (V [B,N,Dm], X [B,N,2] metres ego frame, mask [B,N] bool) or None,
+             train) -> (poses float32 [B, num_poses, 3] (x, y metres, heading rad, ego frame),
+                        aux dict: the module's aux when priors are used, else empty).
+    """
+
+    config: PlannerConfig
+    memory: Any = None
+
+    @nn.compact
+    def __call__(
+        self,
+        observation: jax.Array,
+        ego_status: jax.Array,
+        priors: tuple[jax.Array, jax.Array, jax.Array] | None = None,
+        *,
+        train: bool = False,
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        cfg = self.config
+        image_tokens = ImageEncoder(
+            cfg.encoder_channels, cfg.token_grid, cfg.width, name="encoder"
+        )(observation)
+        status_token = nn.Dense(cfg.width, name="status_encoder")(ego_status.astype(jnp.float32))
+        tokens = jnp.concatenate([image_tokens, status_token[:, None, :]], axis=1)
+        num_tokens = cfg.token_grid * cfg.token_grid + 1
+        position = self.param(
+            "position", nn.initializers.normal(0.02), (num_tokens, cfg.width), jnp.float32
+        )
+        tokens = tokens + position[None]
+        aux: dict[str, jax.Array] = {}
+        if cfg.use_priors:
+            if priors is None or self.memory is None:
+                raise ValueError("this planner uses priors (use_priors=True): pass (V, X, mask)")
+            from prioreye_jax.flax import MemoryAugmentation
+
+            embeddings, positions, mask = priors
+            tokens, aux = MemoryAugmentation(self.memory, name="memory")(
+                tokens, embeddings, positions, mask, train=train
+            )
+        query = self.param("trajectory_query", nn.initializers.normal(0.02), (1, cfg.width))
+        queries = jnp.broadcast_to(query[None], (tokens.shape[0], 1, cfg.width))
+        for i in range(cfg.decoder_layers):
+            queries = DecoderLayer(
+                cfg.decoder_heads, cfg.mlp_ratio, cfg.dropout, name=f"decoder{i}"
+            )(queries, tokens, train=train)
+        queries = nn.LayerNorm(name="decoder_norm")(queries)
+        hidden = nn.relu(nn.Dense(cfg.width, name="head_hidden")(queries[:, 0]))
+        raw = nn.Dense(cfg.num_poses * 3, name="head_out")(hidden)
+        raw = raw.reshape(raw.shape[0], cfg.num_poses, 3)
+        heading = jnp.tanh(raw[..., 2:3]) * _HEADING_SCALE
+        poses = jnp.concatenate([raw[..., :2], heading], axis=-1)
+        return poses, aux

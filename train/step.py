@@ -1,0 +1,122 @@
+"""Pure train and predict steps: `(state, batch) -> (state, metrics)`; the caller jits."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from train.pipeline import Batch
+from train.state import TrainState
+
+
+def trajectory_loss(poses: jax.Array, target: jax.Array) -> jax.Array:
+    """Mean L1 over poses and (x, y, heading), TransFuser's trajectory loss.
+
+    poses, target: float32 [B, P, 3] -> scalar.
+    """
+    return jnp.mean(jnp.abs(poses - target))
+
+
+def displacement_errors(poses: jax.Array, target: jax.Array) -> dict[str, jax.Array]:
+    """ADE and FDE in metres (mean over the batch). poses, target: [B, P, 3]."""
+    distance = jnp.linalg.norm(poses[..., :2] - target[..., :2], axis=-1)
+    return {"ade": jnp.mean(distance), "fde": jnp.mean(distance[:, -1])}
+
+
+def _variables(params: Any, batch_stats: Any) -> dict[str, Any]:
+    variables = {"params": params}
+    if batch_stats:
+        variables["batch_stats"] = batch_stats
+    return variables
+
+
+def summarise_aux(aux: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Batch means of the module's per-sample aux values (attention masses, gate, ...)."""
+    return {
+        f"memory/{name}": jnp.mean(value.astype(jnp.float32))
+        for name, value in aux.items()
+        if hasattr(value, "dtype") and jnp.issubdtype(value.dtype, jnp.number)
+    }
+
+
+TrainStep = Callable[[TrainState, Batch], tuple[TrainState, dict[str, jax.Array]]]
+
+
+def make_train_step(model: Any, tx: optax.GradientTransformation) -> TrainStep:
+    """The pure step `(state, batch) -> (state, metrics)` of `model` under optimizer `tx`.
+
+    The caller jits it (and shards its inputs); metrics are scalars: loss, grad_norm,
+    ade, fde (metres) and batch means of the module's aux.
+    """
+    return functools.partial(train_step, apply_fn=model.apply, tx=tx)
+
+
+def train_step(
+    state: TrainState, batch: Batch, *, apply_fn: Any, tx: optax.GradientTransformation
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One optimisation step on `batch`; returns the new state and scalar metrics."""
+    dropout_key = jax.random.fold_in(state.key, state.step)
+
+    def loss_fn(params: Any) -> tuple[jax.Array, Any]:
+        (poses, aux), updates = apply_fn(
+            _variables(params, state.batch_stats),
+            batch.observation,
+            batch.ego_status,
+            batch.priors(),
+            train=True,
+            rngs={"dropout": dropout_key},
+            mutable=["batch_stats"],
+        )
+        return trajectory_loss(poses, batch.target), (poses, aux, updates)
+
+    (loss, (poses, aux, updates)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state.params
+    )
+    # optax's Adam bias correction raises a Python float to an int32 count, which strict
+    # dtype promotion rejects; our own math above stays strict.
+    with jax.numpy_dtype_promotion("standard"):
+        param_updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, param_updates)
+    new_state = state.replace(
+        step=state.step + 1,
+        params=params,
+        opt_state=opt_state,
+        batch_stats=updates.get("batch_stats", state.batch_stats),
+    )
+    metrics = {
+        "loss": loss,
+        "grad_norm": optax.global_norm(grads),
+        **displacement_errors(poses, batch.target),
+        **summarise_aux(aux),
+    }
+    return new_state, metrics
+
+
+def predict_step(
+    params: Any, batch_stats: Any, batch: Batch, *, apply_fn: Any
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Eval-mode planning: poses float32 [B, P, 3] and the module's aux (per sample)."""
+    return apply_fn(
+        _variables(params, batch_stats),
+        batch.observation,
+        batch.ego_status,
+        batch.priors(),
+        train=False,
+    )
+
+
+def eval_metrics(
+    params: Any, batch_stats: Any, batch: Batch, *, apply_fn: Any
+) -> dict[str, jax.Array]:
+    """Loss, ADE and FDE of eval-mode predictions on a batch with targets."""
+    poses, aux = predict_step(params, batch_stats, batch, apply_fn=apply_fn)
+    return {
+        "loss": trajectory_loss(poses, batch.target),
+        **displacement_errors(poses, batch.target),
+        **summarise_aux(aux),
+    }

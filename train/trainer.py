@@ -1,0 +1,169 @@
+"""The training loop: data, steps, logs, checkpoints and resume, for one config."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from train import checkpoint, parallel, retrofit
+from train.config import TrainConfig
+from train.experiment import Experiment, experiment, load_state
+from train.metrics_log import MetricLog, format_row
+from train.pipeline import build_batch, make_retriever, training_batches
+from train.state import TrainState
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    """What a call of `train_and_evaluate` ends with: the state (on the mesh), its step,
+    and the last logged training row (plus validation metrics when evaluated)."""
+
+    state: TrainState
+    step: int
+    metrics: dict[str, float]
+
+
+def resolve(config: TrainConfig, split: Any, retriever: Any) -> TrainConfig:
+    """Fill the data-dependent fields: raster size from the split, Dm from the bank."""
+    height, width = split.arrays["observation"].shape[1:3]
+    data = dataclasses.replace(config.data, image_shape=(int(height), int(width)))
+    if retriever is not None:
+        data = dataclasses.replace(data, prior_dim=int(retriever.bank.dim))
+        if retriever.num_priors != config.data.num_priors:
+            raise ValueError(
+                f"retriever serves {retriever.num_priors} priors, config expects "
+                f"N={config.data.num_priors}"
+            )
+    return dataclasses.replace(config, data=data)
+
+
+def _check_workdir(workdir: pathlib.Path, config: TrainConfig) -> None:
+    """A workdir belongs to one config: resuming with another one is an error."""
+    if not (workdir / checkpoint.CONFIG_FILE).is_file():
+        return
+    existing = checkpoint.read_config(workdir)
+    if existing != config:
+        raise ValueError(
+            f"{workdir} holds a run of another config ({existing.name}, size {existing.size}); "
+            "use a new --workdir, or the same config to resume"
+        )
+
+
+def _retrofit_params(built: Experiment) -> Any:
+    base_dir = built.config.retrofit.base_workdir
+    if not base_dir:
+        raise ValueError("retrofit needs retrofit.base_workdir: the baseline run's workdir")
+    base, base_state, _ = load_state(base_dir, devices=built.mesh.devices.ravel().tolist())
+    retrofit.check_compatible(built.config, base.config)
+    # The module's initial weights come from a fresh init with this config's seed.
+    params = built.initial_state().params
+    return retrofit.merge_baseline(params, jax.device_get(base_state.params))
+
+
+def _mean_rows(rows: list[dict[str, Any]]) -> dict[str, float]:
+    fetched = jax.device_get(rows)
+    return {k: float(np.mean([r[k] for r in fetched])) for k in fetched[0]}
+
+
+def validate(built: Experiment, state: TrainState, split: Any, retriever: Any) -> dict[str, float]:
+    """Eval-mode loss / ADE / FDE over the first `eval_batches` batches of `split`."""
+    size = built.config.data.batch_size
+    count = min(built.config.eval_batches, len(split.arrays["ego_pose"]) // size)
+    if count == 0:
+        raise ValueError(f"validation split has fewer tokens than one batch of {size}")
+    rows = []
+    for b in range(count):
+        batch = build_batch(split, np.arange(b * size, (b + 1) * size), retriever)
+        batch = parallel.shard_batch(batch, built.mesh)
+        rows.append(built.evaluate(state.params, state.batch_stats, batch))
+    return {f"val/{k}": v for k, v in _mean_rows(rows).items()}
+
+
+def train_and_evaluate(
+    config: TrainConfig,
+    workdir: str | os.PathLike,
+    *,
+    split_dir: str | os.PathLike,
+    bank_dir: str | os.PathLike | None = None,
+    val_split_dir: str | os.PathLike | None = None,
+    stop_at_step: int | None = None,
+    progress: bool = True,
+    devices: Any = None,
+) -> TrainResult:
+    """Train `config` on the split in `split_dir` (priors from the bank in `bank_dir`),
+    writing config, checkpoints and logs to `workdir`; resumes from its latest checkpoint.
+
+    stop_at_step: end this call at that step without a final save, as an interruption
+      would (a later call resumes from the last checkpoint).
+    devices: devices of the data-parallel mesh (default all of `jax.devices()`).
+    """
+    from scenes.dataset import open_split
+
+    workdir = pathlib.Path(workdir)
+    split = open_split(split_dir)
+    retriever = None
+    if config.planner.use_priors:
+        if bank_dir is None:
+            raise ValueError(
+                f"config {config.name!r} uses priors: pass the memory bank (--bank DIR)"
+            )
+        retriever = make_retriever(config.data, split, bank_dir)
+    config = resolve(config, split, retriever)
+    val_split = val_retriever = None
+    if config.eval_every and val_split_dir is not None:
+        val_split = open_split(val_split_dir)
+        if retriever is not None:
+            val_retriever = make_retriever(config.data, val_split, bank_dir)
+    _check_workdir(workdir, config)
+    checkpoint.write_config(workdir, config)
+
+    built = experiment(config, devices)
+    parallel.check_batch_size(config.data.batch_size, built.mesh)
+    manager = checkpoint.checkpoint_manager(workdir, config)
+    log = MetricLog(workdir)
+    try:
+        if manager.latest_step() is not None:
+            state = checkpoint.restore(manager, built.abstract_state())
+        elif config.retrofit is not None:
+            state = built.initial_state(_retrofit_params(built))
+        else:
+            state = built.initial_state()
+        start = int(jax.device_get(state.step))
+        end = config.optim.total_steps
+        if stop_at_step is not None:
+            end = min(end, stop_at_step)
+        last: dict[str, float] = {}
+        window: list[dict[str, Any]] = []
+        bar = tqdm(
+            total=config.optim.total_steps, initial=start, desc=config.name, unit="step",
+            disable=not progress, dynamic_ncols=True,
+        )  # fmt: skip
+        batches = training_batches(
+            split, retriever, batch_size=config.data.batch_size, seed=config.seed,
+            start_step=start, end_step=end, prefetch=config.data.prefetch,
+        )  # fmt: skip
+        for step, batch in batches:
+            state, metrics = built.train_step(state, parallel.shard_batch(batch, built.mesh))
+            window.append(metrics)
+            done = step + 1
+            bar.update(1)
+            if done % config.log_every == 0 or done == config.optim.total_steps:
+                row = _mean_rows(window)
+                window = []
+                if val_split is not None and done % config.eval_every == 0:
+                    row.update(validate(built, state, val_split, val_retriever))
+                last = log.write(done, row)
+                (bar.write if progress else print)(format_row(last))
+            if done % config.checkpoint_every == 0 or done == config.optim.total_steps:
+                checkpoint.save(manager, state)
+        bar.close()
+    finally:
+        log.close()
+        manager.close()
+    return TrainResult(state=state, step=int(jax.device_get(state.step)), metrics=last)
