@@ -84,7 +84,8 @@ class Token:
       ego_pose: float64 [3], rear-axle x, y (m) and yaw (rad), map frame, t = 0.
       ego_status: float32 [8], ego-frame vx, vy (m/s), ax, ay (m/s^2), command one-hot
         [left, forward, right, unknown].
-      command: int, argmax of the one-hot (0 left, 1 forward, 2 right, 3 unknown).
+      command: int, argmax of the one-hot (0 left, 1 forward, 2 right, 3 unknown); for a
+        perturbed start, the command of the logged pose it was moved from.
       future: float32 [8, 3], logged ego poses at 0.5 ... 4.0 s in the ego frame (x, y, yaw):
         the human trajectory in the planner's output format. For stage-2 tokens it is the
         original log's continuation (the perturbed ego has no log of its own).
@@ -318,7 +319,9 @@ def make_token(
     future = to_frame(ego[future_steps, :3], pose).astype(np.float32)
 
     centerline = route_centerline(roadmap, lanes)
-    command = driving_command(centerline, pose)
+    # The command is the route's intention: taken at the logged pose, so a perturbed start
+    # (heading +-0.15 rad moves the point 20 m ahead by 3 m) keeps its scene's command.
+    command = driving_command(centerline, logged_pose)
     status = ego_status(ego[zero], command)
 
     # Agents: every other vehicle that comes within the radius at some frame.

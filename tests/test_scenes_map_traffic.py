@@ -300,3 +300,12 @@ def test_vehicle_box_matches_the_scorer():
     scorer = VehicleConfig()
     for name in ("width", "front_length", "rear_length", "rear_axle_to_center", "wheel_base"):
         assert getattr(PACIFICA, name) == getattr(scorer, name), name
+
+
+def test_perturbed_start_keeps_the_command(turns, roadmap):
+    base = _token_before_junction(turns, roadmap, 1)  # left turn ahead
+    for heading in (-0.3, 0.3):
+        moved = make_token(
+            turns, roadmap, 1, base.time_s, TokenConfig(), perturbation=(0.0, heading, 0.0)
+        )
+        assert moved.command == base.command == LEFT
