@@ -90,3 +90,23 @@ def all_conditions(*, sensor: bool = True, prior: bool = True) -> tuple[Conditio
     if prior:
         out += [Condition(prior=k) for k in PRIOR_CORRUPTIONS]
     return tuple(out)
+
+
+def parse_list(text: str) -> tuple[Condition, ...]:
+    """Conditions from a comma list: `nominal`, `sensor` (all five), `prior` (all three),
+    `all`, or single names such as `sensor/frost`; nominal always comes first, no
+    duplicates."""
+    chosen: list[Condition] = [NOMINAL]
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        if part == "all":
+            found = all_conditions()
+        elif part == "sensor":
+            found = tuple(Condition(sensor=k) for k in SENSOR_CORRUPTIONS)
+        elif part == "prior":
+            found = tuple(Condition(prior=k) for k in PRIOR_CORRUPTIONS)
+        else:
+            found = (parse(part),)
+        chosen += [c for c in found if c not in chosen]
+    return tuple(chosen)

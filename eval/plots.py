@@ -78,3 +78,24 @@ def bar_chart(table: Table, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def bev_figure(
+    roadmap, token, plans: dict[str, np.ndarray], path: str | Path, *, title: str = ""
+) -> Path:
+    """One token's BEV (map, route, agents, lights) with planned trajectories, as PNG.
+
+    plans: name -> float [8, 3] ego-frame poses (x, y m, heading rad), drawn by `scenes.plot`.
+    """
+    from scenes.plot import bev
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 5))
+    bev(ax, roadmap, token, plans={k: np.asarray(v) for k, v in plans.items()})
+    if title:
+        ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

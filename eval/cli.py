@@ -1,0 +1,85 @@
+"""What `eval/epdms.py` runs: check the inputs, evaluate, build the tables, write the report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+from eval import conditions, report, report_files, runner
+
+
+def runs_from_args(checkpoints: list[str], labels: list[str] | None) -> list[runner.PlannerRun]:
+    """Planner runs from --checkpoint / --label, checked before anything is loaded.
+
+    ValueError for a missing checkpoint (naming it) or a label count that does not match.
+    """
+    if labels is not None and len(labels) != len(checkpoints):
+        raise ValueError(
+            f"{len(labels)} --label for {len(checkpoints)} --checkpoint; give one label per "
+            "checkpoint or none"
+        )
+    runs = []
+    for index, path in enumerate(checkpoints):
+        workdir = pathlib.Path(path)
+        config_file = workdir / "config.json"
+        if not config_file.is_file():
+            raise ValueError(
+                f"no checkpoint at {path!r}: expected a training workdir with config.json and "
+                "checkpoints/ (train one with `python train/main.py --config CONFIG --workdir "
+                f"{path} --split SPLIT`)"
+            )
+        if not (workdir / "checkpoints").is_dir():
+            raise ValueError(f"{path!r} has a config.json but no checkpoints/ yet; train it first")
+        config = json.loads(config_file.read_text())
+        label = labels[index] if labels is not None else str(config.get("name", workdir.name))
+        seed = int(config.get("seed", 0))
+        runs.append(runner.PlannerRun(label=label, workdir=workdir, seed=seed))
+    return runs
+
+
+def tables_for(
+    results: runner.Results,
+    splits: list[runner.ScoredSplit],
+    chosen: tuple[conditions.Condition, ...],
+    labels: list[str],
+    table3: tuple[str, str, str] | None,
+) -> list[report.Table]:
+    """Table 1 of every split; Table 4 when sensor corruptions ran; Table 3 when asked."""
+    tables = [report.table1(results.evaluations, split=s.name) for s in splits]
+    if any(c.sensor is not None for c in chosen):
+        tables += [
+            report.table4(results.evaluations, split=s.name, planners={x: x for x in labels})
+            for s in splits
+        ]
+    if table3 is not None:
+        base, c_only, full = table3
+        tables += [
+            report.table3(
+                results.evaluations, split=s.name, baseline=base, context_only=c_only, full=full
+            )
+            for s in splits
+        ]
+    return tables
+
+
+def run_cli(args: argparse.Namespace) -> str:
+    """Evaluate as the command line asks; returns the printed tables."""
+    runs = runs_from_args(args.checkpoint, args.label)
+    labels = [r.label for r in runs]
+    if args.table3 is not None:
+        missing = [x for x in args.table3 if x not in labels]
+        if missing:
+            raise ValueError(f"--table3 names {missing}, which are not among the labels {labels}")
+    chosen = conditions.parse_list(args.conditions)
+    splits = [
+        runner.ScoredSplit.open(path, progress=not args.quiet) for path in args.split
+    ]
+    results = runner.evaluate_all(
+        runs, splits, conditions=chosen, bank_dir=args.bank,
+        references=not args.no_references, batch_size=args.batch_size,
+        progress=not args.quiet,
+    )  # fmt: skip
+    tables = tables_for(results, splits, chosen, labels, args.table3)
+    path = report_files.write_report(args.out, tables, results.evaluations, results.rows)
+    return path.read_text() + f"\nreport written to {path.parent}"

@@ -1,0 +1,64 @@
+"""EPDMS evaluation of trained planners: paper-style tables, CSV, JSON and plots.
+
+    python eval/epdms.py --checkpoint runs/baseline --checkpoint runs/prioreye \
+        --split data/splits/test --split data/splits/navhard --bank data/banks/berlin \
+        --conditions all --out runs/eval
+
+Each --checkpoint is a training workdir (train/main.py); each --split a split directory
+(python -m scenes generate; two-stage splits are aggregated navhard-style).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line of this script."""
+    p = argparse.ArgumentParser(
+        prog="eval/epdms.py",
+        description=(
+            "Restore trained planners, run them over splits (nominal, sensor corruptions, "
+            "prior corruptions), score with NAVSIM-v2 EPDMS and write Table 1 / 3 / 4 as "
+            "text, CSV, JSON and PNG."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    p.add_argument("--checkpoint", action="append", required=True, metavar="WORKDIR",
+                   help="training workdir with config.json and checkpoints (repeatable)")
+    p.add_argument("--label", action="append", default=None,
+                   help="table label of each --checkpoint, in order (default: config name)")
+    p.add_argument("--split", action="append", required=True, metavar="DIR",
+                   help="split directory (repeatable)")
+    p.add_argument("--bank", default=None, help="memory bank directory (planners with priors)")
+    p.add_argument("--conditions", default="nominal",
+                   help="comma list of: nominal, sensor (all five), prior (all three), all, "
+                        "or single conditions such as sensor/frost, prior/visual")
+    p.add_argument("--table3", nargs=3, default=None,
+                   metavar=("BASELINE", "C_ONLY", "FULL"),
+                   help="labels of the planners for the prior-corruption table")
+    p.add_argument("--no-references", action="store_true",
+                   help="skip the PDM-Closed and human-log reference rows")
+    p.add_argument("--batch-size", type=int, default=32, help="evaluation batch size")
+    p.add_argument("--out", default="runs/eval", help="report directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    from eval.cli import run_cli
+
+    try:
+        text = run_cli(args)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""A report on disk: every table as text, CSV and JSON, the records, per-token rows, plots.
+
+Layout of a report directory:
+
+  tables.txt                  every table, as printed
+  tables.json                 every table (numbers as {mean, std, n, relative_percent})
+  csv/<table>.csv             long-format CSV of each table (fractions)
+  evaluations.json            one record per planner, seed, split and condition
+  tokens/<planner>__<seed>__<split>__<condition>.csv   the scorer's row of every token
+  plots/<table>.png           bar chart of each table
+  plots/bev_*.png             best and worst scenes (written by the caller)
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import re
+from collections.abc import Sequence
+
+from eval import plots, report
+from eval.report import Evaluation, Table
+from eval.scoring import TokenScore, token_rows_csv
+
+
+def safe_name(text: str) -> str:
+    """A file-name-safe form of a label: runs of other characters become one underscore."""
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", text).strip("_") or "unnamed"
+
+
+def write_report(
+    out_dir: str | pathlib.Path,
+    tables: Sequence[Table],
+    evaluations: Sequence[Evaluation],
+    rows: dict[tuple[str, int, str, str], list[TokenScore]] | None = None,
+    *,
+    charts: bool = True,
+) -> pathlib.Path:
+    """Write tables, records, token rows and bar charts under `out_dir` (layout above).
+
+    Returns the path of `tables.txt`.
+    """
+    out = pathlib.Path(out_dir)
+    (out / "csv").mkdir(parents=True, exist_ok=True)
+    text = "\n\n".join(report.to_text(t) for t in tables) + "\n"
+    (out / "tables.txt").write_text(text)
+    (out / "tables.json").write_text(report.dumps(tables) + "\n")
+    for table in tables:
+        (out / "csv" / f"{safe_name(table.name)}.csv").write_text(report.to_csv(table))
+    (out / "evaluations.json").write_text(
+        json.dumps([e.to_json() for e in evaluations], indent=2) + "\n"
+    )
+    if rows:
+        (out / "tokens").mkdir(exist_ok=True)
+        for (label, seed, split, condition), token_rows in rows.items():
+            name = "__".join(safe_name(str(p)) for p in (label, seed, split, condition))
+            (out / "tokens" / f"{name}.csv").write_text(token_rows_csv(token_rows))
+    if charts:
+        for table in tables:
+            if table.rows:
+                plots.bar_chart(table, out / "plots" / f"{safe_name(table.name)}.png")
+    return out / "tables.txt"
+
+
+def read_evaluations(path: str | pathlib.Path) -> list[Evaluation]:
+    """The records of an `evaluations.json` written by `write_report`."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ValueError(f"no evaluations at {path}; run an evaluation first (eval/epdms.py)")
+    return [Evaluation.from_json(r) for r in json.loads(path.read_text())]

@@ -1,0 +1,455 @@
+"""Evaluation runner: a trained planner over a split, scored with EPDMS, per condition.
+
+    from eval import runner
+    split = runner.ScoredSplit.open("data/splits/navhard")       # scenes built once
+    planner = runner.load_planner("runs/prioreye")               # orbax checkpoint
+    evaluation = runner.evaluate(planner, split, bank_dir="data/banks/berlin",
+                                 condition=conditions.Condition(sensor="frost"))
+
+Every token of the split is planned (jitted, fixed batch size, so one compile), including
+the 0.5 s predecessors that EC and the two-stage aggregation need; every token is scored
+with the previous token's plan for EC; the split is aggregated one-stage (navtest-like) or
+two-stage (navhard-like) as its manifest says. The module's aux (attention mass on the
+persistent tokens P and on the valid context C) is averaged over the scored tokens.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pathlib
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from eval import adapter
+from eval.conditions import NOMINAL, Condition
+from eval.report import HUMAN_LOG, PDM_CLOSED, Evaluation, StageSummary
+from eval.scoring import (
+    MapContext,
+    Scene,
+    TokenScore,
+    TwoStageGroup,
+    metric_means,
+    one_stage,
+    pdm_closed_plan,
+    prepare_map,
+    score_token,
+    two_stage,
+)
+
+# Fixed evaluation batch: every batch (the last one padded) has this size, so the jitted
+# planner compiles once per split.
+DEFAULT_BATCH_SIZE = 32
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ScoredSplit:
+    """An open split with its scorer inputs, built once and shared by every planner.
+
+    split: `scenes.dataset.Split`. name: a short name for tables (the directory name).
+    scenes / contexts: the scorer's Scene and prepared map of each token (index order).
+    two_stage: the manifest's flag. scored: indices of the tokens whose scores are
+    reported (one-stage: all; two-stage: stage-1 and stage-2 tokens that are not only
+    predecessors).
+    """
+
+    split: Any
+    name: str
+    scenes: tuple[Scene, ...]
+    contexts: tuple[MapContext, ...]
+    two_stage: bool
+    scored: np.ndarray
+
+    @staticmethod
+    def open(directory: str | os.PathLike, *, name: str | None = None,
+             progress: bool = False) -> ScoredSplit:
+        """Open the split in `directory` and build its scorer inputs.
+
+        ValueError naming the directory if it is not a finished split.
+        """
+        from scenes.dataset import open_split
+
+        directory = pathlib.Path(directory)
+        if not directory.is_dir():
+            raise ValueError(
+                f"split {str(directory)!r} does not exist; generate it with "
+                "`python -m scenes generate ...`"
+            )
+        split = open_split(directory)
+        roadmap = split.roadmap()
+        scenes, contexts = [], []
+        for index in tqdm(range(len(split)), desc=f"scenes {directory.name}", unit="token",
+                          disable=not progress, leave=False):
+            scene = adapter.scene(roadmap, split.token(index))
+            scenes.append(scene)
+            contexts.append(prepare_map(scene))
+        arrays = split.arrays
+        two = bool(split.manifest.get("two_stage", False))
+        if two:
+            scored = np.flatnonzero(~np.asarray(arrays["is_prev"], dtype=bool))
+        else:
+            scored = np.arange(len(split))
+        return ScoredSplit(
+            split=split,
+            name=name or directory.name,
+            scenes=tuple(scenes),
+            contexts=tuple(contexts),
+            two_stage=two,
+            scored=scored,
+        )
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    @property
+    def prev_index(self) -> np.ndarray:
+        """int64 [T]: index of each token's 0.5 s predecessor, -1 if none."""
+        return np.asarray(self.split.arrays["prev_index"], dtype=np.int64)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plans:
+    """A planner's output on every token of a split.
+
+    poses: float32 [T, 8, 3] (x, y m, heading rad, ego frame at t = 0, 0.5 ... 4 s).
+    aux: name -> float32 [T] per-token values of the memory module (empty for planners
+    without priors).
+    """
+
+    poses: np.ndarray
+    aux: dict[str, np.ndarray]
+
+
+def load_planner(workdir: str | os.PathLike) -> Any:
+    """Restore the latest checkpoint of a training workdir (`train.predict.Planner`).
+
+    ValueError naming the path and what to do when it holds no trained planner.
+    """
+    workdir = pathlib.Path(workdir)
+    if not workdir.is_dir() or not (workdir / "config.json").is_file():
+        raise ValueError(
+            f"no checkpoint at {str(workdir)!r}: expected a training workdir with config.json "
+            "and orbax checkpoints; train one with `python train/main.py --config "
+            "train/configs/prioreye.py --workdir DIR ...` or pass the right --checkpoint"
+        )
+    from train.predict import load_planner as restore
+
+    return restore(workdir)
+
+
+def plan_split(
+    planner: Any,
+    split: ScoredSplit,
+    *,
+    bank_dir: str | os.PathLike | None = None,
+    condition: Condition = NOMINAL,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    seed: int = 0,
+    retriever: Any = None,
+    progress: bool = False,
+) -> Plans:
+    """Run `planner` over every token of `split` under `condition`.
+
+    Batches have a fixed size (the last is padded by repeating its final token and the
+    padding dropped), so the jitted planner compiles once. The sensor overlay of batch k
+    is drawn from seed + k (one dirty lens per batch); prior corruptions use the same
+    seeds. `retriever` may be passed to reuse one across conditions; otherwise it is
+    built from `bank_dir` as the planner was trained.
+    """
+    from train.pipeline import build_batch
+
+    if batch_size < 1:
+        raise ValueError(f"batch_size={batch_size} must be >= 1")
+    if planner.use_priors and retriever is None:
+        if bank_dir is None:
+            raise ValueError(
+                f"planner {planner.config.name!r} uses priors: pass the memory bank "
+                "(--bank DIR)"
+            )
+        retriever = planner.retriever(split.split, bank_dir)
+    if condition.prior is not None and not planner.use_priors:
+        raise ValueError(
+            f"prior corruption {condition.prior!r} needs a planner with priors; "
+            f"{planner.config.name!r} has none"
+        )
+    total = len(split)
+    poses = np.zeros((total, 8, 3), dtype=np.float32)
+    aux: dict[str, np.ndarray] = {}
+    starts = range(0, total, batch_size)
+    for k, start in enumerate(tqdm(starts, desc=f"plan {planner.config.name}", unit="batch",
+                                   disable=not progress, leave=False)):
+        indices = np.arange(start, min(start + batch_size, total), dtype=np.int64)
+        count = len(indices)
+        padded = np.concatenate([indices, np.full(batch_size - count, indices[-1])])
+        batch = build_batch(
+            split.split,
+            padded,
+            retriever if planner.use_priors else None,
+            prior_corruption=condition.prior,
+            sensor_corruption=condition.sensor,
+            seed=seed + k,
+        )
+        out, extra = planner.plan(batch)
+        poses[indices] = out[:count]
+        for key, value in extra.items():
+            aux.setdefault(key, np.zeros(total, dtype=np.float32))[indices] = (
+                np.asarray(value, np.float32).reshape(batch_size, -1).mean(axis=1)[:count]
+            )
+    return Plans(poses=poses, aux=aux)
+
+
+def score_plans(
+    split: ScoredSplit, poses: np.ndarray, *, progress: bool = False
+) -> list[TokenScore]:
+    """Score every token's plan, with its predecessor's plan for EC (none: EC dropped).
+
+    poses: float [T, 8, 3]. Returns one row per token, in index order; a token that cannot
+    be scored comes back invalid without stopping the others.
+    """
+    poses = np.asarray(poses)
+    if poses.shape != (len(split), 8, 3):
+        raise ValueError(
+            f"plans have shape {poses.shape}, expected ({len(split)}, 8, 3) for split "
+            f"{split.name!r}"
+        )
+    prev = split.prev_index
+    rows = []
+    for index in tqdm(range(len(split)), desc=f"EPDMS {split.name}", unit="token",
+                      disable=not progress, leave=False):
+        previous = poses[prev[index]] if prev[index] >= 0 else None
+        if previous is not None and not np.all(np.isfinite(previous)):
+            previous = None  # no usable earlier plan (a reference that failed): EC dropped
+        rows.append(
+            score_token(
+                split.scenes[index],
+                poses[index],
+                previous_poses=previous,
+                context=split.contexts[index],
+            )
+        )
+    return rows
+
+
+def two_stage_groups(split: ScoredSplit, rows: Sequence[TokenScore]) -> list[TwoStageGroup]:
+    """The scorer's two-stage groups from a two-stage split's layout and per-token rows.
+
+    Each stage-1 token (not a predecessor) is grouped with its predecessor, its stage-2
+    tokens (group == its index, not predecessors) and those tokens' predecessors; starts
+    are the stage-2 tokens' rear-axle positions at their t = 0 (map frame).
+    """
+    arrays = split.split.arrays
+    stage = np.asarray(arrays["stage"])
+    group = np.asarray(arrays["group"])
+    is_prev = np.asarray(arrays["is_prev"], dtype=bool)
+    ego_pose = np.asarray(arrays["ego_pose"])
+    prev = split.prev_index
+    groups = []
+    for original in np.flatnonzero((stage == 1) & ~is_prev):
+        now = np.flatnonzero((stage == 2) & (group == original) & ~is_prev)
+        earlier = np.array([prev[j] for j in now if prev[j] >= 0], dtype=np.int64)
+        groups.append(
+            TwoStageGroup(
+                original=rows[original],
+                previous=rows[prev[original]] if prev[original] >= 0 else None,
+                stage2_now=tuple(rows[j] for j in now),
+                starts_now=ego_pose[now, :2].astype(np.float64),
+                stage2_previous=tuple(rows[j] for j in earlier),
+                starts_previous=ego_pose[earlier, :2].astype(np.float64).reshape(-1, 2),
+            )
+        )
+    return groups
+
+
+def summarise(
+    split: ScoredSplit,
+    rows: Sequence[TokenScore],
+    *,
+    planner: str,
+    condition: Condition = NOMINAL,
+    seed: int = 0,
+    aux: dict[str, np.ndarray] | None = None,
+) -> Evaluation:
+    """One `Evaluation` record from per-token rows: stage means (the scorer's
+    `metric_means`), the split's EPDMS (one-stage mean or two-stage aggregate) and the
+    attention masses averaged over the scored tokens."""
+    stage = np.asarray(split.split.arrays["stage"])
+    if split.two_stage:
+        parts = [
+            ("S1", [rows[i] for i in split.scored if stage[i] == 1]),
+            ("S2", [rows[i] for i in split.scored if stage[i] == 2]),
+        ]
+        value = two_stage(two_stage_groups(split, rows))
+    else:
+        parts = [("S1", [rows[i] for i in split.scored])]
+        value = one_stage([rows[i] for i in split.scored])
+    stages = []
+    for name, part in parts:
+        means = metric_means(part)
+        tokens = int(means.pop("tokens"))
+        score = means.pop("epdms")
+        stages.append(StageSummary(name, tokens, means, score))
+    invalid = sum(1 for i in split.scored if not rows[i].valid)
+
+    def mean_aux(key: str) -> float | None:
+        if not aux or key not in aux:
+            return None
+        value = float(np.mean(aux[key][split.scored]))
+        return value if math.isfinite(value) else None
+
+    return Evaluation(
+        planner=planner,
+        split=split.name,
+        condition=condition.name,
+        seed=seed,
+        epdms=float(value),
+        stages=tuple(stages),
+        invalid_tokens=invalid,
+        attention_persistent=mean_aux("attention_persistent"),
+        attention_context=mean_aux("attention_context"),
+    )
+
+
+def evaluate(
+    planner: Any,
+    split: ScoredSplit,
+    *,
+    label: str | None = None,
+    bank_dir: str | os.PathLike | None = None,
+    condition: Condition = NOMINAL,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    seed: int = 0,
+    retriever: Any = None,
+    progress: bool = False,
+) -> tuple[Evaluation, list[TokenScore], Plans]:
+    """Plan, score and summarise one planner on one split under one condition.
+
+    label: the planner's row in tables (default: its config name). seed: the training
+    seed recorded in the result (corruptions are drawn from the fixed evaluation seed 0).
+    Returns (summary, per-token rows, plans).
+    """
+    plans = plan_split(
+        planner, split, bank_dir=bank_dir, condition=condition, batch_size=batch_size,
+        retriever=retriever, progress=progress,
+    )  # fmt: skip
+    rows = score_plans(split, plans.poses, progress=progress)
+    summary = summarise(
+        split, rows, planner=label or planner.config.name, condition=condition, seed=seed,
+        aux=plans.aux,
+    )  # fmt: skip
+    return summary, rows, plans
+
+
+def reference_plans(split: ScoredSplit, which: str, *, progress: bool = False) -> np.ndarray:
+    """Plans of a reference row: PDM-Closed (`report.PDM_CLOSED`, its selected proposal)
+    or the human log (`report.HUMAN_LOG`, the token's logged future). float64 [T, 8, 3].
+
+    A token PDM-Closed cannot plan gets NaN poses, which the scorer reports as an invalid
+    row.
+    """
+    if which == HUMAN_LOG:
+        return np.stack([scene.human_poses for scene in split.scenes])
+    if which != PDM_CLOSED:
+        raise ValueError(f"unknown reference {which!r}; use {PDM_CLOSED!r} or {HUMAN_LOG!r}")
+    out = np.full((len(split), 8, 3), np.nan)
+    for index, scene in enumerate(tqdm(split.scenes, desc="PDM-Closed", unit="token",
+                                       disable=not progress, leave=False)):
+        try:
+            out[index] = pdm_closed_plan(scene)
+        except ValueError:
+            continue
+    return out
+
+
+def evaluate_reference(
+    split: ScoredSplit, which: str, *, progress: bool = False
+) -> tuple[Evaluation, list[TokenScore]]:
+    """Score a reference row (PDM-Closed or the human log) on `split`, nominal only
+    (neither sees the corrupted sensor or priors)."""
+    poses = reference_plans(split, which, progress=progress)
+    # NaN plans (PDM-Closed failed on a token) come back from the scorer as invalid rows.
+    rows = score_plans(split, poses, progress=progress)
+    return summarise(split, rows, planner=which), rows
+
+
+def best_and_worst(
+    split: ScoredSplit, rows: Sequence[TokenScore], count: int = 2
+) -> tuple[list[int], list[int]]:
+    """Token indices of the `count` highest and lowest scored tokens (valid rows only,
+    reported tokens only), best first / worst first."""
+    candidates = [int(i) for i in split.scored if rows[i].valid]
+    ordered = sorted(candidates, key=lambda i: (rows[i].score, i))
+    return ordered[::-1][:count], ordered[:count]
+
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerRun:
+    """A trained planner to evaluate: its table label, training workdir and seed."""
+
+    label: str
+    workdir: pathlib.Path
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class Results:
+    """Everything one evaluation session produced.
+
+    evaluations: one record per (planner, seed, split, condition), plus reference rows.
+    rows: per-token scorer rows under the same key (label, seed, split, condition name).
+    plans: nominal plans float32 [T, 8, 3] keyed by (label, seed, split), for figures.
+    """
+
+    evaluations: list[Evaluation] = dataclasses.field(default_factory=list)
+    rows: dict[tuple[str, int, str, str], list[TokenScore]] = dataclasses.field(
+        default_factory=dict
+    )
+    plans: dict[tuple[str, int, str], np.ndarray] = dataclasses.field(default_factory=dict)
+
+
+def evaluate_all(
+    runs: Sequence[PlannerRun],
+    splits: Sequence[ScoredSplit],
+    *,
+    conditions: Sequence[Condition] = (NOMINAL,),
+    bank_dir: str | os.PathLike | None = None,
+    references: bool = True,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    progress: bool = True,
+) -> Results:
+    """Evaluate every planner on every split under every condition that applies to it
+    (prior corruptions only to planners with priors), plus the PDM-Closed and human-log
+    reference rows (nominal) when `references`.
+
+    One planner is restored at a time; its retriever is built once per split.
+    """
+    results = Results()
+    for run in runs:
+        planner = load_planner(run.workdir)
+        for split in splits:
+            retriever = planner.retriever(split.split, bank_dir) if planner.use_priors else None
+            if planner.use_priors and bank_dir is None:
+                raise ValueError(f"{run.label!r} uses priors: pass the memory bank (--bank)")
+            for condition in conditions:
+                if condition.prior is not None and not planner.use_priors:
+                    continue
+                summary, rows, plans = evaluate(
+                    planner, split, label=run.label, condition=condition,
+                    batch_size=batch_size, seed=run.seed, retriever=retriever,
+                    progress=progress,
+                )  # fmt: skip
+                results.evaluations.append(summary)
+                results.rows[(run.label, run.seed, split.name, condition.name)] = rows
+                if condition == NOMINAL:
+                    results.plans[(run.label, run.seed, split.name)] = plans.poses
+    if references:
+        for split in splits:
+            for which in (PDM_CLOSED, HUMAN_LOG):
+                summary, rows = evaluate_reference(split, which, progress=progress)
+                results.evaluations.append(summary)
+                results.rows[(which, 0, split.name, NOMINAL.name)] = rows
+    return results
