@@ -168,6 +168,15 @@ def constant_velocity_tracks(tracks: Tracks, num_steps: int, dt: float) -> Track
     )
 
 
+def _corner_min_max(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max over a last axis of 4 (explicit pairs: much faster than reductions)."""
+    a, b, c, d = values[..., 0], values[..., 1], values[..., 2], values[..., 3]
+    return (
+        np.minimum(np.minimum(a, b), np.minimum(c, d)),
+        np.maximum(np.maximum(a, b), np.maximum(c, d)),
+    )
+
+
 def quads_intersect(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """Do convex quadrilaterals (rectangles) intersect, touching included?
 
@@ -178,10 +187,10 @@ def quads_intersect(first: np.ndarray, second: np.ndarray) -> np.ndarray:
         [first[:, 1:3] - first[:, 0:2], second[:, 1:3] - second[:, 0:2]], axis=1
     )  # (N, 4 axes, 2)
     normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)
-    proj_a = np.einsum("nci,nai->nac", first, normals)  # (N, axes, corners)
-    proj_b = np.einsum("nci,nai->nac", second, normals)
-    separated = (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
-    return ~separated.any(axis=1)
+    low_a, high_a = _corner_min_max(np.einsum("nci,nai->nac", first, normals))
+    low_b, high_b = _corner_min_max(np.einsum("nci,nai->nac", second, normals))
+    separated = (high_a < low_b) | (high_b < low_a)  # (N, 4 axes)
+    return ~(separated[:, 0] | separated[:, 1] | separated[:, 2] | separated[:, 3])
 
 
 def candidate_pairs(
@@ -199,19 +208,30 @@ def candidate_pairs(
     empty = np.zeros(0, dtype=int)
     if object_corners.shape[0] == 0:
         return empty, empty, empty
-    ego_low, ego_high = ego_corners.min(axis=2), ego_corners.max(axis=2)  # (B, S, 2)
-    obj_low = np.where(object_valid[..., None], object_corners.min(axis=2), np.inf)
-    obj_high = np.where(object_valid[..., None], object_corners.max(axis=2), -np.inf)
+    ego_x0, ego_x1 = _corner_min_max(ego_corners[..., 0])  # (B, S)
+    ego_y0, ego_y1 = _corner_min_max(ego_corners[..., 1])
+    obj_x0, obj_x1 = _corner_min_max(object_corners[..., 0])  # (A, S)
+    obj_y0, obj_y1 = _corner_min_max(object_corners[..., 1])
+    obj_x0 = np.where(object_valid, obj_x0, np.inf)
+    obj_y0 = np.where(object_valid, obj_y0, np.inf)
+    obj_x1 = np.where(object_valid, obj_x1, -np.inf)
+    obj_y1 = np.where(object_valid, obj_y1, -np.inf)
     # Objects whose boxes never come near any ego box are dropped first.
-    sweep_low, sweep_high = ego_low.min(axis=(0, 1)), ego_high.max(axis=(0, 1))
-    near = np.all((obj_low.min(axis=1) <= sweep_high) & (obj_high.max(axis=1) >= sweep_low), 1)
+    near = (
+        (obj_x0.min(axis=1) <= ego_x1.max())
+        & (obj_x1.max(axis=1) >= ego_x0.min())
+        & (obj_y0.min(axis=1) <= ego_y1.max())
+        & (obj_y1.max(axis=1) >= ego_y0.min())
+    )
     keep = np.nonzero(near)[0]
     if len(keep) == 0:
         return empty, empty, empty
-    obj_low, obj_high = obj_low[keep], obj_high[keep]
     # Axis-aligned bounding boxes overlap (B, A, S), then the exact test on those pairs.
-    close = np.all(
-        (ego_low[:, None] <= obj_high[None]) & (ego_high[:, None] >= obj_low[None]), axis=-1
+    close = (
+        (ego_x0[:, None] <= obj_x1[None, keep])
+        & (ego_x1[:, None] >= obj_x0[None, keep])
+        & (ego_y0[:, None] <= obj_y1[None, keep])
+        & (ego_y1[:, None] >= obj_y0[None, keep])
     )
     rows, objs, steps = np.nonzero(close)
     if len(rows):

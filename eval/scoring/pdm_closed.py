@@ -19,6 +19,9 @@ from eval.scoring.geometry import Tracks, constant_velocity_tracks, ego_coords, 
 from eval.scoring.metrics import MapContext, ego_progress, evaluate_rows
 from eval.scoring.simulation import State, absolute_to_relative, simulate, wrap_angle
 
+# PDM-Closed's forecasts advance in 0.2 s samples (PDMObservation observation_sample_res 2).
+OBSERVATION_STRIDE = 2
+
 
 @dataclass(frozen=True, eq=False)
 class Path:
@@ -169,9 +172,13 @@ def idm_stations(
     steps = int(round(config.pdm_horizon / config.dt)) + 1
     path_index = np.repeat(np.arange(len(offsets)), len(fractions))
     target = np.tile(fractions, len(offsets)) * speed_limit
+    sampled = _subset(tracks, np.ones(len(tracks.ids), dtype=bool), OBSERVATION_STRIDE)
     obstacle_station, obstacle_speed, on_path = _leading_obstacles(
-        path, tracks, red_polygons, offsets, config
+        path, sampled, red_polygons, offsets, config
     )
+    relevant = on_path.any(axis=(0, 1))  # obstacles that are ever on a lateral path
+    obstacle_station, obstacle_speed = obstacle_station[:, relevant], obstacle_speed[:, relevant]
+    on_path = on_path[:, :, relevant]
     s0 = path.project(start_state[None, :2])[0][0]
     station = np.full(len(target), s0)
     speed = np.full(len(target), max(float(start_state[State.VX]), 0.0))
@@ -180,7 +187,7 @@ def idm_stations(
     sqrt_ab = 2.0 * np.sqrt(config.idm_accel_max * config.idm_decel_max)
     front = config.vehicle.front_length
     for step in range(1, steps):
-        time = step - 1
+        time = (step - 1) // OBSERVATION_STRIDE
         gap = obstacle_station[time][None, :] - station[:, None] - front  # (15, A')
         ahead = on_path[path_index, time] & (obstacle_station[time][None, :] > station[:, None])
         gap = np.where(ahead, gap, np.inf)
@@ -330,13 +337,14 @@ def pdm_closed(
     return select_proposal(proposals, states, history, context, config)
 
 
-def _subset(tracks: Tracks, keep: np.ndarray) -> Tracks:
+def _subset(tracks: Tracks, keep: np.ndarray, stride: int = 1) -> Tracks:
+    """The objects where ``keep``, every ``stride``-th step."""
     return Tracks(
         ids=tuple(i for i, k in zip(tracks.ids, keep, strict=True) if k),
-        pose=tracks.pose[keep],
+        pose=tracks.pose[keep, ::stride],
         size=tracks.size[keep],
-        velocity=tracks.velocity[keep],
-        valid=tracks.valid[keep],
+        velocity=tracks.velocity[keep, ::stride],
+        valid=tracks.valid[keep, ::stride],
         is_agent=tracks.is_agent[keep],
         is_static=tracks.is_static[keep],
         first_speed=tracks.first_speed[keep],
