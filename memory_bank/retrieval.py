@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from memory_bank.bank import MemoryBank
-from memory_bank.lane_graph import GridIndex, LaneGraph, grid_index, point_segment_distance
+from memory_bank.lane_graph import GridIndex, LaneGraph, grid_index
 
 # RETRIEVAL.md / release memory_config.py: N = 20 bins of 5 m, 5 m radius, 60 degrees.
 NUM_PRIORS = 20
@@ -67,6 +67,9 @@ class _Trees:
     root (the start lane itself) comes first. ``total`` is the summed full length of the lanes
     after the start up to and including the node; ``parent_total`` the parent's (-inf for
     the root); ``leaf`` marks dead ends and cycle closures; ``parent`` is a global index.
+    ``keys[c]`` (float64 [4, T]) is what command ``c`` minimises over candidates ending at the
+    node: the turn angle (deg, rounded) from the start lane to the node's lane, negated for
+    left, as is for right, absolute for forward and unknown.
     """
 
     offsets: np.ndarray
@@ -76,6 +79,22 @@ class _Trees:
     parent_total: np.ndarray
     leaf: np.ndarray
     depth: np.ndarray
+    keys: np.ndarray
+
+
+def lane_directions(graph: LaneGraph) -> np.ndarray:
+    """float64 [L, 2]: unit vector from each lane's first to last vertex ((0, 0) if equal)."""
+    first = graph.vertices[graph.vertex_offsets[:-1]]
+    chord = graph.vertices[graph.vertex_offsets[1:] - 1] - first
+    norm = np.hypot(chord[:, 0], chord[:, 1])
+    return chord / np.where(norm > 0, norm, 1.0)[:, None]
+
+
+def turn_angle(first: np.ndarray, last: np.ndarray) -> np.ndarray:
+    """Signed angle (deg, left positive, rounded to ANGLE_DECIMALS) between unit vectors."""
+    angle = np.degrees(np.arctan2(first[..., 0] * last[..., 1] - first[..., 1] * last[..., 0],
+                                  first[..., 0] * last[..., 0] + first[..., 1] * last[..., 1]))
+    return np.round(angle, ANGLE_DECIMALS)
 
 
 def build_trees(graph: LaneGraph, lookahead: float) -> _Trees:
@@ -110,9 +129,18 @@ def build_trees(graph: LaneGraph, lookahead: float) -> _Trees:
                     stack.append((child, index, total + length[child], total, depth + 1,
                                   path + (child,)))
         offsets.append(len(lane_out))
+    lanes = np.array(lane_out, np.int64)
+    counts = np.diff(np.array(offsets, np.int64))
+    direction = lane_directions(graph)
+    root = np.repeat(np.arange(graph.num_lanes), counts)
+    angle = turn_angle(direction[root], direction[lanes])
+    # Command order [left, forward, right, unknown]: left takes the largest angle, right the
+    # smallest, forward and unknown the smallest |angle| (RETRIEVAL.md step 5).
+    keys = np.stack([-angle, np.abs(angle), angle, np.abs(angle)])
     return _Trees(
+        keys=keys,
         offsets=np.array(offsets, np.int64),
-        lane=np.array(lane_out, np.int64),
+        lane=lanes,
         parent=np.array(parent_out, np.int64),
         total=np.array(total_out, np.float64),
         parent_total=np.array(ptotal_out, np.float64),
@@ -160,6 +188,61 @@ def parse_commands(commands: np.ndarray, batch: int) -> np.ndarray:
     return commands.astype(np.int64)
 
 
+def _segment_table(graph: LaneGraph, vertices: np.ndarray) -> np.ndarray:
+    """float64 [5, K] per listed vertex: x, y, segment dx, dy, 1 / length^2 (0 if none).
+
+    Stored in start-index order so one query reads a contiguous column range."""
+    end = graph.segment_end[vertices]
+    ax, ay = graph.vertices[vertices, 0], graph.vertices[vertices, 1]
+    dx, dy = graph.vertices[end, 0] - ax, graph.vertices[end, 1] - ay
+    length2 = dx * dx + dy * dy
+    inverse = np.where(length2 > 0, 1.0 / np.where(length2 > 0, length2, 1.0), 0.0)
+    return np.stack([ax, ay, dx, dy, inverse])
+
+
+def _distances(x, y, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared distance from points (x, y) to listed segments and to their first vertex.
+
+    ``table`` is a [5, K] slice of :func:`_segment_table`. Returns (float64 [K] squared
+    segment distance, complex128 [K] squared vertex distance + 1j * position), the complex
+    form so one ``minimum.reduceat`` yields each run's nearest vertex and where it is.
+    """
+    px = x - table[0]
+    py = y - table[1]
+    dx, dy = table[2], table[3]
+    t = (px * dx + py * dy) * table[4]
+    np.maximum(t, 0.0, out=t)
+    np.minimum(t, 1.0, out=t)
+    ex = px - t * dx
+    ey = py - t * dy
+    closest = np.empty(len(px), np.complex128)
+    closest.real = px * px + py * py
+    closest.imag = np.arange(len(px))
+    return ex * ex + ey * ey, closest
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _StartIndex:
+    """Cell -> centerline vertices that can matter for a start lane anywhere in the cell, split
+    into runs of one lane each (items ascend by vertex, hence by lane, within a cell).
+
+    Attributes:
+      grid: the cell lists (items are vertex indices).
+      run_offsets: int64 [C + 1]: runs of cell ``c`` are ``run_offsets[c]:run_offsets[c+1]``.
+      run_start: int64 [R], position of the run's first item in ``grid.items``.
+      run_length: int64 [R], items in the run.
+      run_lane: int64 [R], the lane of the run.
+      run_reach2: float64 [R], squared start-lane reach of that lane (radius + width / 2).
+    """
+
+    grid: GridIndex
+    run_offsets: np.ndarray
+    run_start: np.ndarray
+    run_length: np.ndarray
+    run_lane: np.ndarray
+    run_reach2: np.ndarray
+
+
 class Retriever:
     """Fixed-N priors from a memory bank for ego poses and driving commands.
 
@@ -171,17 +254,23 @@ class Retriever:
       bin_size: metres per slot.
       search_radius: start-lane radius (m) around the ego, beyond half the lane width.
       heading_tolerance: rad; start lanes whose heading differs more are dropped.
+      index_cell, node_cell: grid cell sizes (m) of the start-lane and node indexes.
+      chunk: poses processed together in ``retrieve_batch`` (keeps work arrays in cache).
+
+    ``retrieve`` runs a scalar path tuned for one pose; ``retrieve_batch`` runs array code
+    over many poses. Both apply the same arithmetic to the same tables, and the tests hold
+    them equal element for element.
     """
 
     def __init__(self, graph: LaneGraph, bank: MemoryBank, num_priors: int = NUM_PRIORS,
                  strategy: str = "intention", *, bin_size: float = BIN_SIZE,
                  search_radius: float = SEARCH_RADIUS,
-                 heading_tolerance: float = HEADING_TOLERANCE, index_cell: float = 12.0,
-                 node_cell: float = 20.0) -> None:
+                 heading_tolerance: float = HEADING_TOLERANCE, index_cell: float = 8.0,
+                 node_cell: float = 20.0, chunk: int = 256) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
-        if num_priors < 1:
-            raise ValueError(f"num_priors must be >= 1, got {num_priors}")
+        if num_priors < 1 or chunk < 1:
+            raise ValueError(f"num_priors and chunk must be >= 1, got {num_priors}, {chunk}")
         if not (bin_size > 0 and search_radius >= 0 and 0 <= heading_tolerance <= math.pi):
             raise ValueError("bin_size must be > 0 m, search_radius >= 0 m and "
                              "heading_tolerance in [0, pi] rad")
@@ -200,29 +289,41 @@ class Retriever:
         self.lookahead = self.num_priors * self.bin_size
         self.search_radius = float(search_radius)
         self.heading_tolerance = float(heading_tolerance)
-        self._node_xy = np.asarray(bank.node_xy, np.float64)
+        self.chunk = int(chunk)
+        node_xy = np.asarray(bank.node_xy, np.float64)
+        self._node_xy = node_xy
+        self._node_x = np.ascontiguousarray(node_xy[:, 0])
+        self._node_y = np.ascontiguousarray(node_xy[:, 1])
+        self._node_lane = np.asarray(bank.node_lane, np.int32)
         self._lane_nodes = np.asarray(bank.lane_node_offsets, np.int64)
-        self._segment_end = graph.segment_end
         if strategy == "intention":
-            self._vertex_index = self._candidate_index(index_cell)
+            self._start_index = self._build_start_index(index_cell)
+            self._segments = _segment_table(graph, self._start_index.grid.items)
             self._trees = build_trees(graph, self.lookahead)
-            first = graph.vertices[graph.vertex_offsets[:-1]]
-            last = graph.vertices[graph.vertex_offsets[1:] - 1]
-            chord = last - first
-            norm = np.hypot(chord[:, 0], chord[:, 1])
-            self._direction = chord / np.where(norm > 0, norm, 1.0)[:, None]
         else:
-            self._node_index = grid_index(self._node_xy, self._node_xy, node_cell)
+            self._node_index = grid_index(node_xy, node_xy, node_cell)
 
-    def _candidate_index(self, cell: float) -> GridIndex:
-        """Cell -> every vertex whose segment can lie within the start-lane radius (plus half
-        the widest lane, plus one vertex spacing so the closest vertex is listed too) of some
-        point of the cell; one cell lookup per query then finds all candidates."""
+    def _build_start_index(self, cell: float) -> _StartIndex:
+        """Every vertex whose segment can lie within the start-lane reach (plus one vertex
+        spacing, so the lane's closest vertex is listed too) of some point of the cell."""
         graph = self.graph
         reach = self.search_radius + (graph.width.max() / 2 if graph.num_lanes else 0.0) \
             + graph.max_spacing
-        a, b = graph.vertices, graph.vertices[self._segment_end]
-        return grid_index(np.minimum(a, b) - reach, np.maximum(a, b) + reach, cell)
+        a, b = graph.vertices, graph.vertices[graph.segment_end]
+        grid = grid_index(np.minimum(a, b) - reach, np.maximum(a, b) + reach, cell)
+        lanes = graph.vertex_lane[grid.items]
+        cells = np.repeat(np.arange(len(grid.offsets) - 1), np.diff(grid.offsets))
+        fresh = np.ones(len(lanes), bool)
+        fresh[1:] = (lanes[1:] != lanes[:-1]) | (cells[1:] != cells[:-1])
+        run_start = np.flatnonzero(fresh)
+        run_offsets = np.zeros(len(grid.offsets), np.int64)
+        np.cumsum(np.bincount(cells[run_start], minlength=len(grid.offsets) - 1),
+                  out=run_offsets[1:])
+        run_lane = lanes[run_start]
+        run_reach = self.search_radius + graph.width[run_lane] * 0.5
+        return _StartIndex(grid=grid, run_offsets=run_offsets, run_start=run_start,
+                           run_length=np.diff(np.r_[run_start, len(lanes)]),
+                           run_lane=run_lane, run_reach2=run_reach * run_reach)
 
     # ------------------------------------------------------------------------------ public
 
@@ -230,7 +331,15 @@ class Retriever:
         """Priors for one map-frame pose (x, y m; yaw rad) and command (0..3 or one-hot [4])."""
         command = np.asarray(command)
         commands = command[None] if command.ndim == 1 else np.array([command])
-        return self.retrieve_batch(np.array([[x, y, yaw]], np.float64), commands)[0]
+        pose = np.array([x, y, yaw], np.float64)
+        if not np.all(np.isfinite(pose)):
+            raise ValueError("pose holds NaN or inf; pass finite map-frame x, y (m), yaw (rad)")
+        code = int(parse_commands(commands, 1)[0])
+        if self.strategy == "proximity":
+            return self.retrieve_batch(pose[None], np.array([code]))[0]
+        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+        nodes = self._nodes_one(x, y, yaw, code)
+        return self._assemble_one(x, y, yaw, nodes)
 
     def retrieve_batch(self, poses: np.ndarray, commands: np.ndarray) -> Priors:
         """Priors for B poses: ``poses`` float [B, 3] (x m, y m, yaw rad, map frame),
@@ -241,66 +350,183 @@ class Retriever:
         if not np.all(np.isfinite(poses)):
             raise ValueError("poses hold NaN or inf; pass finite map-frame x, y (m), yaw (rad)")
         commands = parse_commands(commands, len(poses))
-        if self.strategy == "proximity":
-            nodes = self._nearest_nodes(poses)
-        else:
-            nodes = self._intention_nodes(poses, commands)
-        return self._assemble(poses, nodes)
+        batch, slots = len(poses), self.num_priors
+        out = Priors(embeddings=np.zeros((batch, slots, self.bank.dim), np.float32),
+                     positions=np.zeros((batch, slots, 2), np.float32),
+                     mask=np.zeros((batch, slots), bool),
+                     lane_ids=np.full((batch, slots), -1, np.int32),
+                     node_ids=np.full((batch, slots), -1, np.int32))
+        for begin in range(0, batch, self.chunk):
+            part = slice(begin, min(begin + self.chunk, batch))
+            if self.strategy == "proximity":
+                nodes = self._nearest_nodes(poses[part])
+            else:
+                nodes = self._intention_nodes(poses[part], commands[part])
+            self._assemble_into(out, part, poses[part], nodes)
+        return out
 
     def route(self, x: float, y: float, yaw: float, command: int) -> np.ndarray:
         """Lane indices (int64) of the path the intention strategy picks; empty if none."""
-        poses = np.array([[x, y, yaw]], np.float64)
-        start, vertex = self._start_lanes(poses)
-        if start[0] < 0:
+        if self.strategy != "intention":
+            raise ValueError("route() belongs to the intention strategy")
+        code = int(parse_commands(np.array([command]), 1)[0])
+        start, vertex = self._start_one(float(x), float(y), float(yaw))
+        if start < 0:
             return np.zeros(0, np.int64)
-        chosen = self._choose(poses, parse_commands(np.array([command]), 1), start, vertex)
-        return self._paths(chosen)[1]
+        return np.array(self._path_one(self._choose_one(start, vertex, code)), np.int64)
 
-    # --------------------------------------------------------------------------- internals
+    # ------------------------------------------------------------------- one pose, scalar
+
+    def _start_one(self, x: float, y: float, yaw: float) -> tuple[int, int]:
+        """(start lane, its closest vertex) for one pose, (-1, -1) if none."""
+        index = self._start_index
+        grid = index.grid
+        i = min(max(int((x - grid.origin[0]) // grid.cell), 0), grid.shape[0] - 1)
+        j = min(max(int((y - grid.origin[1]) // grid.cell), 0), grid.shape[1] - 1)
+        cell = i * grid.shape[1] + j
+        first, stop = int(grid.offsets[cell]), int(grid.offsets[cell + 1])
+        if first == stop:
+            return -1, -1
+        segment2, closest = _distances(x, y, self._segments[:, first:stop])
+        r0, r1 = int(index.run_offsets[cell]), int(index.run_offsets[cell + 1])
+        local = index.run_start[r0:r1] - first
+        near2 = np.minimum.reduceat(segment2, local)
+        ok = np.flatnonzero(near2 <= index.run_reach2[r0:r1])
+        if len(ok) == 0:
+            return -1, -1
+        # Complex minimum is lexicographic: (smallest squared distance, first position).
+        closest = np.minimum.reduceat(closest, local)[ok]
+        vertex = grid.items[first + closest.imag.astype(np.int64)]
+        turn = np.abs(np.mod(self.graph.vertex_heading[vertex] - yaw + np.pi, 2 * np.pi)
+                      - np.pi)
+        keep = np.flatnonzero(turn <= self.heading_tolerance)
+        if len(keep) == 0:
+            return -1, -1
+        best = keep[np.argmin(closest.real[keep])]
+        return int(index.run_lane[r0 + ok[best]]), int(vertex[best])
+
+    def _choose_one(self, start: int, vertex: int, command: int) -> int:
+        """Chosen DFS tree node (global index) for one pose with a start lane."""
+        trees = self._trees
+        remaining = self.graph.lane_length[start] - self.graph.vertex_arclength[vertex]
+        a, b = int(trees.offsets[start]), int(trees.offsets[start + 1])
+        candidate = (trees.parent_total[a:b] + remaining < self.lookahead) \
+            & ((trees.total[a:b] + remaining >= self.lookahead) | trees.leaf[a:b])
+        nodes = np.flatnonzero(candidate)
+        return a + int(nodes[np.argmin(trees.keys[command, a:b][nodes])])
+
+    def _path_one(self, node: int) -> list[int]:
+        trees = self._trees
+        path = []
+        while node >= 0:
+            path.append(int(trees.lane[node]))
+            node = int(trees.parent[node])
+        return path[::-1]
+
+    def _nodes_one(self, x: float, y: float, yaw: float, command: int) -> np.ndarray:
+        """Node index per slot, int64 [N], -1 for empty slots (RETRIEVAL.md steps 1-6)."""
+        slots = self.num_priors
+        out = np.full(slots, -1, np.int64)
+        start, vertex = self._start_one(x, y, yaw)
+        if start < 0:
+            return out
+        path = self._path_one(self._choose_one(start, vertex, command))
+        offsets = self._lane_nodes
+        if len(path) == 1:
+            nodes = np.arange(offsets[path[0]], offsets[path[0] + 1])
+        else:
+            nodes = np.concatenate([np.arange(offsets[lane], offsets[lane + 1])
+                                    for lane in path])
+        dx = self._node_x[nodes] - x
+        dy = self._node_y[nodes] - y
+        angle = np.array([yaw])
+        ahead = np.flatnonzero(dx * np.cos(angle) + dy * np.sin(angle) >= 0)
+        if len(ahead) == 0:
+            return out
+        nodes, dx, dy = nodes[ahead], dx[ahead], dy[ahead]
+        # Steps: ego to the first node, then node to node (same arithmetic as the batch path).
+        sx = self._node_x[nodes]
+        sy = self._node_y[nodes]
+        sx[1:] -= sx[:-1].copy()
+        sy[1:] -= sy[:-1].copy()
+        sx[0], sy[0] = dx[0], dy[0]
+        cumulative = np.cumsum(np.hypot(sx, sy))
+        count = int(np.searchsorted(cumulative, self.lookahead, side="right"))
+        slot = np.floor(cumulative[:count] / self.bin_size).astype(np.int64)
+        count = int(np.searchsorted(slot, slots))
+        if count == 0:
+            return out
+        slot, nodes = slot[:count], nodes[:count]
+        fresh = np.flatnonzero(slot[1:] != slot[:-1]) + 1
+        out[slot[0]] = nodes[0]
+        out[slot[fresh]] = nodes[fresh]
+        return out
+
+    def _assemble_one(self, x: float, y: float, yaw: float, nodes: np.ndarray) -> Priors:
+        slots = self.num_priors
+        mask = nodes >= 0
+        embeddings = np.zeros((slots, self.bank.dim), np.float32)
+        positions = np.zeros((slots, 2), np.float32)
+        lanes = np.full(slots, -1, np.int32)
+        where = np.flatnonzero(mask)
+        if len(where):
+            picked = nodes[where]
+            embeddings[where] = self.bank.embedding(picked)
+            dx = self._node_x[picked] - x
+            dy = self._node_y[picked] - y
+            angle = np.array([-yaw])
+            cos, sin = np.cos(angle), np.sin(angle)
+            positions[where, 0] = dx * cos - dy * sin
+            positions[where, 1] = dx * sin + dy * cos
+            lanes[where] = self._node_lane[picked]
+        return Priors(embeddings=embeddings, positions=positions, mask=mask, lane_ids=lanes,
+                      node_ids=nodes.astype(np.int32))
+
+    # --------------------------------------------------------------------- many poses, arrays
 
     def _start_lanes(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Start lane (int64 [B], -1 if none) and its vertex closest to the ego (int64 [B])."""
-        graph = self.graph
+        index = self._start_index
+        grid = index.grid
         batch = len(poses)
         start = np.full(batch, -1, np.int64)
         vertex = np.full(batch, -1, np.int64)
-        index = self._vertex_index
-        cell = index.cell_of(poses[:, 0], poses[:, 1])
-        first = index.offsets[cell]
-        counts = index.offsets[cell + 1] - first
+        x, y, yaw = poses[:, 0], poses[:, 1], poses[:, 2]
+        cell = grid.cell_of(x, y)
+        first = grid.offsets[cell]
+        counts = grid.offsets[cell + 1] - first
         if counts.sum() == 0:
             return start, vertex
+        position = _ranges(first, counts)
         query = np.repeat(np.arange(batch), counts)
-        v = index.items[_ranges(first, counts)]
-        px, py = poses[query, 0], poses[query, 1]
-        a = graph.vertices[v]
-        b = graph.vertices[self._segment_end[v]]
-        to_segment = point_segment_distance(px, py, a[:, 0], a[:, 1], b[:, 0], b[:, 1])
-        to_vertex = np.hypot(px - a[:, 0], py - a[:, 1])
-        lane = graph.vertex_lane[v]
-        # Items of a cell ascend by vertex, hence by lane: (query, lane) runs are contiguous.
-        group = query * graph.num_lanes + lane
-        closest = _argmin_per_group(to_vertex, group)
-        heads = np.flatnonzero(_first_of_groups(group))
-        near = np.minimum.reduceat(to_segment, heads)
-        lane_of, query_of, vertex_of = lane[closest], query[closest], v[closest]
-        turn = np.abs(np.mod(graph.vertex_heading[vertex_of] - poses[query_of, 2] + np.pi,
-                             2 * np.pi) - np.pi)
-        ok = (near <= self.search_radius + graph.width[lane_of] / 2) \
-            & (turn <= self.heading_tolerance)
-        if not ok.any():
+        segment2, closest = _distances(x[query], y[query], self._segments[:, position])
+        run_first = index.run_offsets[cell]
+        run_counts = index.run_offsets[cell + 1] - run_first
+        run = _ranges(run_first, run_counts)
+        starts = index.run_start[run] + np.repeat(np.cumsum(counts) - counts - first,
+                                                  run_counts)
+        near2 = np.minimum.reduceat(segment2, starts)
+        ok = np.flatnonzero(near2 <= index.run_reach2[run])
+        if len(ok) == 0:
             return start, vertex
-        kept = np.flatnonzero(ok)
-        best = kept[_argmin_per_group(to_vertex[closest[kept]], query_of[kept])]
-        start[query_of[best]] = lane_of[best]
-        vertex[query_of[best]] = vertex_of[best]
+        closest = np.minimum.reduceat(closest, starts)[ok]
+        closest_vertex = grid.items[position[closest.imag.astype(np.int64)]]
+        run_query = np.repeat(np.arange(batch), run_counts)[ok]
+        turn = np.abs(np.mod(self.graph.vertex_heading[closest_vertex] - yaw[run_query] + np.pi,
+                             2 * np.pi) - np.pi)
+        keep = np.flatnonzero(turn <= self.heading_tolerance)
+        if len(keep) == 0:
+            return start, vertex
+        best = keep[_argmin_per_group(closest.real[keep], run_query[keep])]
+        start[run_query[best]] = index.run_lane[run[ok[best]]]
+        vertex[run_query[best]] = closest_vertex[best]
         return start, vertex
 
-    def _choose(self, poses: np.ndarray, commands: np.ndarray, start: np.ndarray,
+    def _choose(self, commands: np.ndarray, start: np.ndarray,
                 vertex: np.ndarray) -> np.ndarray:
         """Chosen DFS tree node (global index, -1 without start lane) per query."""
         graph, trees = self.graph, self._trees
-        chosen = np.full(len(poses), -1, np.int64)
+        chosen = np.full(len(start), -1, np.int64)
         valid = np.flatnonzero(start >= 0)
         if len(valid) == 0:
             return chosen
@@ -311,17 +537,11 @@ class Retriever:
         node = _ranges(first, counts)
         owner = np.repeat(np.arange(len(valid)), counts)
         r = remaining[owner]
-        candidate = (trees.parent_total[node] + r < self.lookahead) \
-            & ((trees.total[node] + r >= self.lookahead) | trees.leaf[node])
+        candidate = np.flatnonzero((trees.parent_total[node] + r < self.lookahead)
+                                   & ((trees.total[node] + r >= self.lookahead)
+                                      | trees.leaf[node]))
         node, owner = node[candidate], owner[candidate]
-        u = self._direction[s[owner]]
-        w = self._direction[trees.lane[node]]
-        angle = np.degrees(np.arctan2(u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0],
-                                      u[:, 0] * w[:, 0] + u[:, 1] * w[:, 1]))
-        angle = np.round(angle, ANGLE_DECIMALS)
-        command = commands[valid][owner]
-        # left: largest angle; right: smallest; forward and unknown: smallest |angle|.
-        key = np.where(command == 0, -angle, np.where(command == 2, angle, np.abs(angle)))
+        key = trees.keys[commands[valid][owner], node]
         pick = _argmin_per_group(key, owner)
         chosen[valid[owner[pick]]] = node[pick]
         return chosen
@@ -333,17 +553,15 @@ class Retriever:
         if len(valid) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         depth = trees.depth[chosen[valid]]
-        width = int(depth.max()) + 1
-        table = np.full((len(valid), width), -1, np.int64)
+        table = np.full((len(valid), int(depth.max()) + 1), -1, np.int64)
         current = chosen[valid].copy()
         column = depth.copy()
-        while True:
-            alive = current >= 0
-            if not alive.any():
-                break
+        alive = np.arange(len(valid))
+        while len(alive):
             table[alive, column[alive]] = trees.lane[current[alive]]
             current[alive] = trees.parent[current[alive]]
             column[alive] -= 1
+            alive = alive[current[alive] >= 0]
         rows, cols = np.nonzero(table >= 0)
         return valid[rows], table[rows, cols]
 
@@ -352,37 +570,35 @@ class Retriever:
         batch, slots = len(poses), self.num_priors
         nodes = np.full((batch, slots), -1, np.int64)
         start, vertex = self._start_lanes(poses)
-        chosen = self._choose(poses, commands, start, vertex)
-        query, lane = self._paths(chosen)
+        query, lane = self._paths(self._choose(commands, start, vertex))
         if len(query) == 0:
             return nodes
         first = self._lane_nodes[lane]
         counts = self._lane_nodes[lane + 1] - first
         node = _ranges(first, counts)
         owner = np.repeat(query, counts)
-        xy = self._node_xy[node]
-        delta = xy - poses[owner, :2]
-        ahead = delta[:, 0] * np.cos(poses[owner, 2]) + delta[:, 1] * np.sin(poses[owner, 2]) \
-            >= 0
-        node, owner, xy, delta = node[ahead], owner[ahead], xy[ahead], delta[ahead]
+        nx = self._node_x[node]
+        ny = self._node_y[node]
+        x, y = poses[owner, 0], poses[owner, 1]
+        ahead = np.flatnonzero((nx - x) * np.cos(poses[:, 2])[owner]
+                               + (ny - y) * np.sin(poses[:, 2])[owner] >= 0)
+        node, owner, nx, ny = node[ahead], owner[ahead], nx[ahead], ny[ahead]
         if len(node) == 0:
             return nodes
-        # Ragged -> padded rows so each query's running distance is its own cumsum.
+        # Each query's running distance is the cumsum of its own row, as in the scalar path.
         heads = _first_of_groups(owner)
-        column = np.arange(len(node)) - np.repeat(np.flatnonzero(heads),
-                                                  np.diff(np.r_[np.flatnonzero(heads),
-                                                                len(node)]))
-        step = np.empty(len(node))
-        step[heads] = np.hypot(delta[heads, 0], delta[heads, 1])
-        inner = ~heads
-        step[inner] = np.hypot(*(xy[inner] - xy[np.flatnonzero(inner) - 1]).T)
-        width = int(column.max()) + 1
-        table = np.full((batch, width), np.inf)
+        head_at = np.flatnonzero(heads)
+        column = np.arange(len(node)) - np.repeat(head_at, np.diff(np.r_[head_at, len(node)]))
+        previous_x = np.empty(len(node))
+        previous_y = np.empty(len(node))
+        previous_x[1:], previous_y[1:] = nx[:-1], ny[:-1]
+        previous_x[heads], previous_y[heads] = poses[owner[heads], 0], poses[owner[heads], 1]
+        step = np.hypot(nx - previous_x, ny - previous_y)
+        table = np.full((batch, int(column.max()) + 1), np.inf)
         table[owner, column] = step
         cumulative = np.cumsum(table, axis=1)[owner, column]
-        keep = cumulative <= self.lookahead
         slot = np.floor(cumulative / self.bin_size).astype(np.int64)
-        keep &= slot < slots
+        keep = np.flatnonzero((cumulative <= self.lookahead) & (slot < slots))
         owner, slot, node = owner[keep], slot[keep], node[keep]
         fresh = _first_of_groups(owner * (slots + 1) + slot)
         nodes[owner[fresh], slot[fresh]] = node[fresh]
@@ -392,8 +608,7 @@ class Retriever:
         """The N nodes nearest each pose, nearest first (ties by node index): int64 [B, N]."""
         batch, slots = len(poses), self.num_priors
         nodes = np.full((batch, slots), -1, np.int64)
-        total = len(self._node_xy)
-        if total == 0:
+        if len(self._node_xy) == 0:
             return nodes
         index = self._node_index
         low, high = self._node_xy.min(axis=0), self._node_xy.max(axis=0)
@@ -404,7 +619,7 @@ class Retriever:
             radius = index.cell
             while True:
                 found = index.items_in_box((x - radius, y - radius), (x + radius, y + radius))
-                distance = np.hypot(self._node_xy[found, 0] - x, self._node_xy[found, 1] - y)
+                distance = np.hypot(self._node_x[found] - x, self._node_y[found] - y)
                 inside = distance <= radius
                 if inside.sum() >= slots or radius >= everything:
                     break
@@ -414,22 +629,24 @@ class Retriever:
             nodes[row, :len(order)] = found[order]
         return nodes
 
-    def _assemble(self, poses: np.ndarray, nodes: np.ndarray) -> Priors:
-        """Gather embeddings and ego-frame positions of node indices int64 [B, N] (-1 empty)."""
-        batch, slots = nodes.shape
+    def _assemble_into(self, out: Priors, part: slice, poses: np.ndarray,
+                       nodes: np.ndarray) -> None:
+        """Write embeddings and ego-frame positions of node indices int64 [b, N] (-1 empty)
+        into rows ``part`` of the batch outputs."""
         mask = nodes >= 0
         rows, cols = np.nonzero(mask)
         picked = nodes[rows, cols]
-        embeddings = np.zeros((batch, slots, self.bank.dim), np.float32)
-        positions = np.zeros((batch, slots, 2), np.float32)
-        lanes = np.full((batch, slots), -1, np.int32)
-        if len(picked):
-            embeddings[rows, cols] = self.bank.embedding(picked)
-            dx = self._node_xy[picked, 0] - poses[rows, 0]
-            dy = self._node_xy[picked, 1] - poses[rows, 1]
-            cos, sin = np.cos(-poses[rows, 2]), np.sin(-poses[rows, 2])
-            positions[rows, cols, 0] = dx * cos - dy * sin
-            positions[rows, cols, 1] = dx * sin + dy * cos
-            lanes[rows, cols] = np.asarray(self.bank.node_lane)[picked]
-        return Priors(embeddings=embeddings, positions=positions, mask=mask, lane_ids=lanes,
-                      node_ids=nodes.astype(np.int32))
+        out.mask[part] = mask
+        out.node_ids[part] = nodes
+        if len(picked) == 0:
+            return
+        embeddings = out.embeddings[part]
+        embeddings[rows, cols] = self.bank.embedding(picked)
+        dx = self._node_x[picked] - poses[rows, 0]
+        dy = self._node_y[picked] - poses[rows, 1]
+        angle = -poses[:, 2]
+        cos, sin = np.cos(angle)[rows], np.sin(angle)[rows]
+        positions = out.positions[part]
+        positions[rows, cols, 0] = dx * cos - dy * sin
+        positions[rows, cols, 1] = dx * sin + dy * cos
+        out.lane_ids[part][rows, cols] = self._node_lane[picked]
