@@ -9,6 +9,7 @@ statistics of the official phi are reduced over the named batch axis `BATCH_AXIS
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -72,20 +73,63 @@ jax.tree_util.register_dataclass(Params, data_fields=["weights"], meta_fields=["
 # ----------------------------------------------------------------------------- init
 
 
-def _uniform(key: Array, shape: tuple[int, ...], fan_in: int) -> Array:
-    """torch's default Linear/Conv init: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
-    bound = 1.0 / math.sqrt(fan_in)
-    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+def _random_bits(key: Array, shape: tuple[int, ...]) -> Array:
+    """uint32 random bits from XLA's Philox generator, keyed by a `jax.random` key.
+
+    `jax.random` (partitionable threefry) costs ~3 s of XLA CPU compile time per draw, the
+    native generator ~0.3 s; the draws here (initial weights, dropout masks) need only be
+    deterministic for a given key.
+    """
+    _, bits = jax.lax.rng_bit_generator(
+        _key_words(key), shape, dtype=jnp.uint32, algorithm=jax.lax.RandomAlgorithm.RNG_PHILOX
+    )
+    return bits
 
 
-def _dense(key: Array, fan_in: int, fan_out: int, *, taps: int = 1) -> Tree:
-    """torch Linear / Conv1d default init; kernel `[in, out]` or `[taps, in, out]`."""
-    kernel_key, bias_key = jax.random.split(key)
+def _key_words(key: Array, stream: int = 0) -> Array:
+    """A key (typed, or raw uint32 data) as 4 uint32 words; `stream` gives independent
+    sub-keys without a threefry hash."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    words = key.reshape(-1).astype(jnp.uint32)
+    if words.shape[0] < 4:
+        words = jnp.concatenate([words, jnp.zeros((4 - words.shape[0],), jnp.uint32)])
+    return words[:4] ^ jnp.asarray([0, 0, 0, stream], jnp.uint32)
+
+
+def _uniform01(key: Array, shape: tuple[int, ...]) -> Array:
+    """float32 uniform on [0, 1) from the top 23 random bits."""
+    mantissa = (_random_bits(key, shape) >> 9) | np.uint32(0x3F800000)
+    return jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0
+
+
+def _normal(key: Array, shape: tuple[int, ...]) -> Array:
+    """float32 standard normal by inverse CDF, sqrt(2) erfinv(u), u uniform on (-1, 1)."""
+    lowest = np.float32(-1.0) + np.float32(2.0**-23)
+    u = jnp.maximum(2.0 * _uniform01(key, shape) - 1.0, lowest)
+    return np.float32(math.sqrt(2.0)) * jax.lax.erf_inv(u)
+
+
+def _uniform_blocks(key: Array, blocks: list[tuple[tuple[int, ...], float]]) -> list[Array]:
+    """U(-bound, bound) arrays for `(shape, bound)` blocks from one random draw.
+
+    One draw per weight group keeps the compiled initialiser small (each random op
+    costs seconds of XLA compile time on a CPU).
+    """
+    sizes = [math.prod(shape) for shape, _ in blocks]
+    flat = 2.0 * _uniform01(key, (sum(sizes),)) - 1.0
+    out, start = [], 0
+    for (shape, bound), size in zip(blocks, sizes, strict=True):
+        out.append(flat[start : start + size].reshape(shape) * bound)
+        start += size
+    return out
+
+
+def _dense_blocks(fan_in: int, fan_out: int, taps: int = 1) -> list[tuple[tuple[int, ...], float]]:
+    """torch Linear / Conv1d default init, U(+-1/sqrt(fan_in)) for kernel and bias."""
+    bound = 1.0 / math.sqrt(fan_in * taps)
     shape = (fan_in, fan_out) if taps == 1 else (taps, fan_in, fan_out)
-    return {
-        "kernel": _uniform(kernel_key, shape, fan_in * taps),
-        "bias": _uniform(bias_key, (fan_out,), fan_in * taps),
-    }
+    return [(shape, bound), ((fan_out,), bound)]
 
 
 def _affine(dim: int) -> Tree:
@@ -94,38 +138,51 @@ def _affine(dim: int) -> Tree:
 
 def _init_phi(key: Array, config: Config) -> Tree:
     if config.variant == "paper":
-        return {"linear": _dense(key, config.prior_dim, config.dim)}
-    key1, key3 = jax.random.split(key)
+        kernel, bias = _uniform_blocks(key, _dense_blocks(config.prior_dim, config.dim))
+        return {"linear": {"kernel": kernel, "bias": bias}}
+    blocks = _dense_blocks(config.prior_dim, config.dim) + _dense_blocks(
+        config.dim, config.dim, taps=3
+    )
+    kernel1, bias1, kernel3, bias3 = _uniform_blocks(key, blocks)
     return {
-        "conv1": _dense(key1, config.prior_dim, config.dim),
+        "conv1": {"kernel": kernel1, "bias": bias1},
         "bn1": _affine(config.dim),
-        "conv3": _dense(key3, config.dim, config.dim, taps=3),
+        "conv3": {"kernel": kernel3, "bias": bias3},
         "bn3": _affine(config.dim),
     }
 
 
 def _init_attention(key: Array, config: Config) -> Tree:
     dim = config.dim
-    in_key, out_key = jax.random.split(key)
-    # torch MultiheadAttention: xavier_uniform on the packed [3D, D] weight, zero biases.
-    bound = math.sqrt(6.0 / (3 * dim + dim))
+    # torch MultiheadAttention: xavier_uniform on the packed [3D, D] weight, zero biases,
+    # out_proj with the Linear default.
+    xavier = math.sqrt(6.0 / (3 * dim + dim))
+    in_kernel, out_kernel = _uniform_blocks(
+        key, [((dim, 3 * dim), xavier), ((dim, dim), 1.0 / math.sqrt(dim))]
+    )
     return {
-        "in_kernel": jax.random.uniform(in_key, (dim, 3 * dim), jnp.float32, -bound, bound),
+        "in_kernel": in_kernel,
         "in_bias": jnp.zeros((3 * dim,), jnp.float32),
-        "out_kernel": _uniform(out_key, (dim, dim), dim),
+        "out_kernel": out_kernel,
         "out_bias": jnp.zeros((dim,), jnp.float32),
     }
 
 
 def _init_gate(key: Array, config: Config) -> Tree:
-    hidden_key, out_key = jax.random.split(key)
-    out = _dense(out_key, config.gate_hidden, config.dim)
-    out["bias"] = jnp.full((config.dim,), GATE_BIAS_INIT, jnp.float32)
-    return {"hidden": _dense(hidden_key, config.gate_inputs, config.gate_hidden), "out": out}
+    blocks = _dense_blocks(config.gate_inputs, config.gate_hidden)
+    blocks += _dense_blocks(config.gate_hidden, config.dim)[:1]
+    hidden_kernel, hidden_bias, out_kernel = _uniform_blocks(key, blocks)
+    return {
+        "hidden": {"kernel": hidden_kernel, "bias": hidden_bias},
+        "out": {
+            "kernel": out_kernel,
+            "bias": jnp.full((config.dim,), GATE_BIAS_INIT, jnp.float32),
+        },
+    }
 
 
 def _init_persistent(key: Array, config: Config) -> Array:
-    return jax.random.normal(key, (config.num_persistent, config.dim), jnp.float32)
+    return _normal(key, (config.num_persistent, config.dim))
 
 
 def weight_initializers(config: Config) -> dict[str, Any]:
@@ -173,10 +230,15 @@ def init(key: Array, config: Config) -> tuple[Params, Tree]:
     """
     if not isinstance(config, Config):
         raise ValueError(f"init expects a prioreye_jax.Config, got {type(config).__name__}")
+    return Params(config, _init_weights(key, config)), initial_state(config)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _init_weights(key: Array, config: Config) -> Tree:
+    # One compiled program instead of dozens of eagerly dispatched random ops.
     groups = weight_initializers(config)
-    keys = jax.random.split(key, len(groups))
-    weights = {name: make(k) for (name, make), k in zip(groups.items(), keys, strict=True)}
-    return Params(config, weights), initial_state(config)
+    keys = [_key_words(key, stream) for stream in range(1, len(groups) + 1)]
+    return {name: make(k) for (name, make), k in zip(groups.items(), keys, strict=True)}
 
 
 def param_count(params: Params) -> int:
@@ -200,9 +262,19 @@ def sinusoid_2d(anchors: Array, dim: int) -> Array:
     # Frequencies as a float32 constant, the way the release computes them.
     rate = np.float32(-math.log(SINUSOID_BASE) / half)
     freq = np.exp(np.arange(0, half, 2, dtype=np.float32) * rate)  # [D/4]
-    angles = anchors[:, :, None] * jnp.asarray(freq)  # [N, 2, D/4]
+    angles = anchors[:, :, None] * jnp.asarray(freq)[None, None, :]  # [N, 2, D/4]
     pe = jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1)  # [N, 2, D/4, 2]
     return pe.reshape(anchors.shape[0], dim)
+
+
+def _row(vector: Array, ndim: int) -> Array:
+    """`[D]` -> `[1, ..., 1, D]` of rank `ndim` (explicit broadcasting, no rank promotion)."""
+    return vector.reshape((1,) * (ndim - 1) + vector.shape)
+
+
+def _linear(x: Array, p: Tree) -> Array:
+    """`[T, in] @ kernel [in, out] + bias [out]` -> `[T, out]`."""
+    return x @ p["kernel"] + p["bias"][None]
 
 
 def _layer_norm(x: Array, p: Tree) -> Array:
@@ -210,7 +282,8 @@ def _layer_norm(x: Array, p: Tree) -> Array:
     mean = jnp.mean(x, axis=-1, keepdims=True)
     centred = x - mean
     var = jnp.mean(centred * centred, axis=-1, keepdims=True)
-    return centred * jax.lax.rsqrt(var + LAYER_NORM_EPS) * p["scale"] + p["bias"]
+    scale, bias = _row(p["scale"], x.ndim), _row(p["bias"], x.ndim)
+    return centred * jax.lax.rsqrt(var + LAYER_NORM_EPS) * scale + bias
 
 
 def _batch_norm(
@@ -225,14 +298,14 @@ def _batch_norm(
         (normalised `[N, D]`, updated stats; unchanged in eval mode).
     """
     if not train:
-        inv = jax.lax.rsqrt(stats["var"] + BATCH_NORM_EPS)
-        return (x - stats["mean"]) * inv * p["scale"] + p["bias"], stats
+        inv = jax.lax.rsqrt(stats["var"] + BATCH_NORM_EPS) * p["scale"]
+        return (x - stats["mean"][None]) * inv[None] + p["bias"][None], stats
     samples = x.shape[0]
     mean = jnp.mean(x, axis=0)
     if axis_name is not None:
         mean = jax.lax.pmean(mean, axis_name)
         samples *= jax.lax.psum(1, axis_name)
-    centred = x - mean
+    centred = x - mean[None]
     var = jnp.mean(centred * centred, axis=0)
     if axis_name is not None:
         var = jax.lax.pmean(var, axis_name)
@@ -242,7 +315,8 @@ def _batch_norm(
         "var": (1.0 - BATCH_NORM_MOMENTUM) * stats["var"] + BATCH_NORM_MOMENTUM * unbiased,
         "count": stats["count"] + 1,
     }
-    return centred * jax.lax.rsqrt(var + BATCH_NORM_EPS) * p["scale"] + p["bias"], new_stats
+    inv = jax.lax.rsqrt(var + BATCH_NORM_EPS) * p["scale"]
+    return centred * inv[None] + p["bias"][None], new_stats
 
 
 def _phi(
@@ -256,9 +330,9 @@ def _phi(
 ) -> tuple[Array, Tree]:
     """phi(V): `[N, Dm] -> [N, D]` (official: Conv1d k1, BN, ReLU, Conv1d k3, BN, ReLU)."""
     if config.variant == "paper":
-        return priors @ weights["linear"]["kernel"] + weights["linear"]["bias"], state
+        return _linear(priors, weights["linear"]), state
     stats = state["phi"]
-    h = priors @ weights["conv1"]["kernel"] + weights["conv1"]["bias"]
+    h = _linear(priors, weights["conv1"])
     h, bn1 = _batch_norm(h, weights["bn1"], stats["bn1"], train=train, axis_name=axis_name)
     h = jax.nn.relu(h)
     # Kernel-3 cross-correlation with zero padding as one matmul: [h[n-1]; h[n]; h[n+1]].
@@ -266,7 +340,7 @@ def _phi(
     slots = h.shape[0]
     taps = jnp.concatenate([padded[:slots], h, padded[2:]], axis=-1)  # [N, 3D]
     kernel = weights["conv3"]["kernel"].reshape(3 * config.dim, config.dim)
-    h = taps @ kernel + weights["conv3"]["bias"]
+    h = taps @ kernel + weights["conv3"]["bias"][None]
     h, bn3 = _batch_norm(h, weights["bn3"], stats["bn3"], train=train, axis_name=axis_name)
     return jax.nn.relu(h), {"phi": {"bn1": bn1, "bn3": bn3}}
 
@@ -300,27 +374,26 @@ def _attention(
     valid: Array,
     weights: Tree,
     config: Config,
-    *,
-    train: bool,
-    rng: Array | None,
+    keep: Array | None,
 ) -> tuple[Array, Array]:
     """torch `nn.MultiheadAttention(q, M, M)` with key padding and attention dropout.
 
     Args:
         queries: `[Q, D]`; memory: `[T, D]` (T = K + N); valid: `[T]` bool.
+        keep: dropout keep-mask `[H, Q, T]` bool (training), or None for no dropout.
     Returns:
         (attended `[Q, D]`, exactly zero for a query with no valid key;
          head-averaged attention weights before dropout `[Q, T]`).
     """
     dim, heads, head_dim = config.dim, config.num_heads, config.head_dim
     w_in, b_in = weights["in_kernel"], weights["in_bias"]
-    q = (queries @ w_in[:, :dim] + b_in[:dim]) * (1.0 / math.sqrt(head_dim))
-    kv = memory @ w_in[:, dim:] + b_in[dim:]  # [T, 2D]
+    q = (queries @ w_in[:, :dim] + b_in[None, :dim]) * (1.0 / math.sqrt(head_dim))
+    kv = memory @ w_in[:, dim:] + b_in[None, dim:]  # [T, 2D]
     q = q.reshape(q.shape[0], heads, head_dim)
     k = kv[:, :dim].reshape(kv.shape[0], heads, head_dim)
     v = kv[:, dim:].reshape(kv.shape[0], heads, head_dim)
     scores = jnp.einsum("qhc,thc->hqt", q, k)
-    scores = jnp.where(valid, scores, -jnp.inf)
+    scores = jnp.where(valid[None, None, :], scores, -jnp.inf)
     # Softmax that gives all-zero weights (not NaN) when every key is invalid.
     top = jax.lax.stop_gradient(jnp.max(scores, axis=-1, keepdims=True))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
@@ -328,12 +401,10 @@ def _attention(
     total = jnp.sum(expd, axis=-1, keepdims=True)
     probs = expd / jnp.where(total > 0, total, 1.0)  # [H, Q, T]
     mixed = probs
-    if train and config.attention_dropout > 0:
-        keep_rate = 1.0 - config.attention_dropout
-        keep = jax.random.bernoulli(rng, keep_rate, probs.shape)
-        mixed = jnp.where(keep, probs * (1.0 / keep_rate), 0.0)
+    if keep is not None:
+        mixed = jnp.where(keep, probs * (1.0 / (1.0 - config.attention_dropout)), 0.0)
     out = jnp.einsum("hqt,thc->qhc", mixed, v).reshape(queries.shape[0], dim)
-    out = out @ weights["out_kernel"] + weights["out_bias"]
+    out = out @ weights["out_kernel"] + weights["out_bias"][None]
     if not config.use_persistent:
         out = jnp.where(jnp.any(valid), out, 0.0)
     return out, jnp.mean(probs, axis=0)
@@ -349,9 +420,10 @@ def _gate(state_tokens: Array, attended: Array, weights: Tree, config: Config) -
         s_norm = jnp.maximum(_safe_norm(state_tokens), COSINE_EPS)
         m_norm = jnp.maximum(_safe_norm(attended), COSINE_EPS)
         features.append(dot / (s_norm * m_norm))
-    h = jnp.concatenate(features, axis=-1) @ weights["hidden"]["kernel"] + weights["hidden"]["bias"]
-    h = jax.nn.gelu(h, approximate=False)
-    return jax.nn.sigmoid(h @ weights["out"]["kernel"] + weights["out"]["bias"])
+    h = jax.nn.gelu(
+        _linear(jnp.concatenate(features, axis=-1), weights["hidden"]), approximate=False
+    )
+    return jax.nn.sigmoid(_linear(h, weights["out"]))
 
 
 def _forward_one(
@@ -361,7 +433,7 @@ def _forward_one(
     priors: Array,
     anchors: Array,
     mask: Array | None,
-    rng: Array | None,
+    keep: Array | None,
     *,
     config: Config,
     train: bool,
@@ -371,9 +443,9 @@ def _forward_one(
     official = config.variant == "official"
     valid = valid_priors(priors, anchors, mask, config)
     finite = jnp.all(jnp.isfinite(priors), axis=-1) & jnp.all(jnp.isfinite(anchors), axis=-1)
-    keep = valid if config.zero_invalid_priors else finite
-    priors = jnp.where(keep[:, None], priors, 0.0)
-    anchors = jnp.where(keep[:, None], anchors, 0.0)
+    retained = valid if config.zero_invalid_priors else finite
+    priors = jnp.where(retained[:, None], priors, 0.0)
+    anchors = jnp.where(retained[:, None], anchors, 0.0)
 
     memory_parts, memory_valid = [], []
     if config.use_persistent:
@@ -397,9 +469,7 @@ def _forward_one(
     queries = _layer_norm(tokens, weights["q_norm"]) if official else tokens
     if official:
         memory = _layer_norm(memory, weights["k_norm"])
-    attended, probs = _attention(
-        queries, memory, memory_valid, weights["attention"], config, train=train, rng=rng
-    )
+    attended, probs = _attention(queries, memory, memory_valid, weights["attention"], config, keep)
     if official:
         attended = _layer_norm(attended, weights["m_norm"])
     gate = _gate(queries, attended, weights["gate"], config)
@@ -527,24 +597,19 @@ def apply(
     dtype = S.dtype
     S, V, X = S.astype(jnp.float32), V.astype(jnp.float32), X.astype(jnp.float32)
     weights = params.weights
+    keep = None
+    if needs_rng:
+        # One draw for the whole batch: [B?, H, Q, T] keep-mask of the attention weights.
+        slots = config.memory_slots + (V.shape[-2] if config.use_context else 0)
+        shape = S.shape[:-1][:-1] + (config.num_heads, S.shape[-2], slots)
+        keep = _uniform01(rng, shape) < 1.0 - config.attention_dropout
     if not batched:
         out, state, aux = _forward_one(
-            weights,
-            state,
-            S,
-            V,
-            X,
-            mask,
-            rng if needs_rng else None,
-            config=config,
-            train=train,
-            axis_name=None,
+            weights, state, S, V, X, mask, keep, config=config, train=train, axis_name=None
         )
         return out.astype(dtype), state, aux
 
-    keys = jax.random.split(rng, S.shape[0]) if needs_rng else None
-
-    def one(tokens, priors, anchors, sample_mask, key):
+    def one(tokens, priors, anchors, sample_mask, sample_keep):
         return _forward_one(
             weights,
             state,
@@ -552,7 +617,7 @@ def apply(
             priors,
             anchors,
             sample_mask,
-            key,
+            sample_keep,
             config=config,
             train=train,
             axis_name=BATCH_AXIS,
@@ -560,8 +625,8 @@ def apply(
 
     out, state, aux = jax.vmap(
         one,
-        in_axes=(0, 0, 0, None if mask is None else 0, None if keys is None else 0),
+        in_axes=(0, 0, 0, None if mask is None else 0, None if keep is None else 0),
         out_axes=(0, None, 0),
         axis_name=BATCH_AXIS,
-    )(S, V, X, mask, keys)
+    )(S, V, X, mask, keep)
     return out.astype(dtype), state, aux
