@@ -26,7 +26,7 @@ from eval.scoring import RedLights, Scene, score_token  # noqa: E402
 from eval.scoring import synthetic as syn  # noqa: E402
 from eval.scoring.inputs import ObjectKind  # noqa: E402
 
-TARGET_TOKENS_PER_SECOND = 100.0  # docs/BENCHMARKS.md, per core
+TARGET_TOKENS_PER_SECOND = 100.0  # the project's benchmark target, per core
 
 
 def build_scene(index: int, rng: np.random.Generator) -> tuple[Scene, np.ndarray, np.ndarray]:

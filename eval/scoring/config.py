@@ -3,7 +3,7 @@
 Units: metres, seconds, radians, m/s, m/s^2. Sources are the official NAVSIM v2 code
 (``pdm_scorer.py``, ``pdm_comfort_metrics.py``, ``batch_lqr.py``,
 ``batch_kinematic_bicycle.py``, ``pdm_closed_planner``) and nuplan-devkit
-(``get_pacifica_parameters``), as summarised in docs/EPDMS.md.
+(``get_pacifica_parameters``).
 """
 
 from __future__ import annotations
