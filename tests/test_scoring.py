@@ -256,7 +256,7 @@ def test_bad_inputs_give_clear_errors_and_invalid_rows() -> None:
     assert not broken.valid and "NaN" in broken.error
     bad_objects = Scene(**{**scene.__dict__, "objects": syn.moving_objects(
         [{"id": "a", "x": 5.0, "y": 0.0}], times=(0.0, 1.0, 2.0))})
-    row = score_token(bad_objects, plan * 0)
+    row = score_token(bad_objects, np.zeros((8, 3)))
     assert not row.valid and "cover 0 ... 4.0" in row.error
     bad_map = Scene(**{**scene.__dict__, "map": syn.straight_road()[0].__class__(
         lanes=np.array([shapely.Point(0, 0)], dtype=object), lane_ids=("a",),

@@ -20,6 +20,8 @@ from eval.scoring import (
     human_filter,
     metric_means,
     one_stage,
+    prepare_token,
+    score_token,
     score_tokens,
     table_csv,
     table_json,
@@ -115,3 +117,31 @@ def test_score_tokens_keeps_going_after_a_bad_token() -> None:
     assert one_stage(rows) == pytest.approx(rows[0].score)
     with pytest.raises(ValueError, match="2 scenes"):
         score_tokens(scenes, plans[:1], progress=False)
+
+
+def _same_rows(first: TokenScore, second: TokenScore) -> None:
+    assert first.token == second.token and first.valid == second.valid
+    for group in ("agent", "reference", "human", "filtered"):
+        a, b = getattr(first, group).as_dict(), getattr(second, group).as_dict()
+        for name in a:
+            assert a[name] == pytest.approx(b[name], nan_ok=True, abs=1e-12), (group, name)
+    assert first.score == pytest.approx(second.score, abs=1e-12)
+
+
+def test_batched_split_equals_token_by_token_and_prepared_equals_cold() -> None:
+    car = {"id": "lead", "x": 30.0, "y": -0.5 * syn.LANE_WIDTH, "vx": 4.0}
+    scenes = [
+        syn.scene(token="empty", speed=8.0),
+        syn.scene(token="lead", speed=10.0, objects=syn.moving_objects([car])),
+        syn.scene(token="slow", speed=3.0),
+    ]
+    plans = [syn.constant_speed_plan(8.0), syn.constant_speed_plan(10.0),
+             syn.constant_speed_plan(4.0, lateral=0.5)]
+    previous = [syn.constant_speed_plan(8.0), None, syn.constant_speed_plan(3.0)]
+    batched = score_tokens(scenes, plans, previous_plans=previous, batch_size=3, progress=False)
+    for scene, plan, prev, row in zip(scenes, plans, previous, batched, strict=True):
+        alone = score_token(scene, plan, previous_poses=prev)
+        _same_rows(row, alone)
+        warm = score_token(scene, plan, previous_poses=prev, prepared=prepare_token(scene))
+        _same_rows(warm, alone)
+    assert math.isnan(batched[1].agent.ec) and not math.isnan(batched[0].agent.ec)

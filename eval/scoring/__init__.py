@@ -34,10 +34,12 @@ from eval.scoring.inputs import (
 from eval.scoring.metrics import MapContext, prepare_map
 from eval.scoring.results import METRIC_NAMES, Metrics, TokenScore
 from eval.scoring.score import (
+    PreparedToken,
     epdms,
     human_filter,
     invalid_rows,
     pdm_closed_plan,
+    prepare_token,
     score_token,
     score_tokens,
 )
@@ -51,6 +53,7 @@ __all__ = [
     "Metrics",
     "ObjectKind",
     "Objects",
+    "PreparedToken",
     "RedLights",
     "Route",
     "Scene",
@@ -68,6 +71,7 @@ __all__ = [
     "one_stage",
     "pdm_closed_plan",
     "prepare_map",
+    "prepare_token",
     "score_token",
     "score_tokens",
     "table_csv",

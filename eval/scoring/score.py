@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from time import process_time
 
 import numpy as np
@@ -15,16 +16,19 @@ from tqdm import tqdm
 
 from eval.scoring.comfort import extended_comfort
 from eval.scoring.config import ScoringConfig
-from eval.scoring.geometry import tracks_at
+from eval.scoring.geometry import Tracks, tracks_at
 from eval.scoring.inputs import EgoHistory, Scene, validate_poses, validate_scene
 from eval.scoring.metrics import (
     MapContext,
+    RowMetrics,
     ego_progress,
     evaluate_rows,
     prepare_map,
     red_light_states,
 )
 from eval.scoring.pdm_closed import (
+    PdmClosedResult,
+    PdmProposals,
     pdm_closed,
     pdm_closed_proposals,
     select_proposal,
@@ -103,91 +107,285 @@ def _tick(timings: dict[str, float] | None, name: str, start: float) -> float:
     return now
 
 
-def _score(
-    scene: Scene,
+@dataclass(frozen=True, eq=False)
+class PreparedToken:
+    """The planner-independent part of a token's score (NAVSIM's metric cache).
+
+    Build it once per token with ``prepare_token`` (or let ``score_tokens`` build it) and
+    reuse it for every planner scored on that token: PDM-Closed's reference and the
+    human log are simulated and scored only once.
+
+    Attributes:
+        scene: the token's inputs.
+        context: the prepared map.
+        tracks: objects on the 0.1 s scoring grid.
+        red: (P, 41) red-light states per step.
+        start: (11,) ego state at t = 0; previous_start: at t = -0.5 s (None if the
+            history is shorter).
+        history: (H', 11) logged states for HC, or None.
+        reference: PDM-Closed's result; reference_states (41, 11) its selected
+            proposal's simulated first 4 s.
+        rows: sub-metrics of [reference, human] (EP not yet normalised).
+    """
+
+    scene: Scene
+    context: MapContext
+    tracks: Tracks
+    red: np.ndarray
+    start: np.ndarray
+    previous_start: np.ndarray | None
+    history: np.ndarray | None
+    reference: PdmClosedResult
+    reference_states: np.ndarray
+    rows: RowMetrics
+
+
+@dataclass(frozen=True, eq=False)
+class _Setup:
+    scene: Scene
+    context: MapContext
+    tracks: Tracks
+    red: np.ndarray
+    start: np.ndarray
+    previous_start: np.ndarray | None
+    history: np.ndarray | None
+
+
+def _setup(scene: Scene, config: ScoringConfig, context: MapContext | None) -> _Setup:
+    validate_scene(scene, config.horizon)
+    steps = config.num_steps
+    offset = config.ec_frame_offset * config.dt
+    previous_start = None
+    if float(scene.ego.times[0]) <= -offset + 1e-9:
+        previous_start = initial_state(scene.ego, -offset)
+    return _Setup(
+        scene=scene,
+        context=context or prepare_map(scene),
+        tracks=tracks_at(scene.objects, np.arange(steps) * config.dt),
+        red=red_light_states(scene.red_lights, steps, config.dt),
+        start=initial_state(scene.ego, 0.0),
+        previous_start=previous_start,
+        history=history_states(scene.ego, config),
+    )
+
+
+def _reference_poses(start: np.ndarray, poses: np.ndarray, config: ScoringConfig) -> np.ndarray:
+    """(41, 3) world reference of a planner output (8, 3) from the state ``start`` (11,)."""
+    return plan_to_reference(
+        start[[State.X, State.Y, State.HEADING]],
+        poses[None],
+        np.asarray(config.plan_times),
+        config.dt,
+        config.num_steps,
+    )[0]
+
+
+def _finish(
+    prepared: PreparedToken,
     poses: np.ndarray,
-    previous_poses: np.ndarray | None,
+    agent_states: np.ndarray,
+    previous_states: np.ndarray | None,
     config: ScoringConfig,
-    context: MapContext | None,
     timings: dict[str, float] | None,
 ) -> TokenScore:
+    """Score the simulated agent (41, 11) against the prepared reference and human."""
+    rows = evaluate_rows(
+        agent_states[None], prepared.context, prepared.tracks, prepared.red, prepared.history,
+        config, timings,
+    )
     clock = process_time()
-    validate_scene(scene, config.horizon)
-    poses = validate_poses("poses", poses, config.num_plan_poses)
-    if previous_poses is not None:
-        previous_poses = validate_poses("previous_poses", previous_poses, config.num_plan_poses)
-    steps = config.num_steps
-    start = initial_state(scene.ego, 0.0)
-    history = history_states(scene.ego, config)
-    context = context or prepare_map(scene)
-    tracks = tracks_at(scene.objects, np.arange(steps) * config.dt)
-    red = red_light_states(scene.red_lights, steps, config.dt)
-    clock = _tick(timings, "prepare", clock)
-
-    proposals = pdm_closed_proposals(
-        start,
-        np.asarray(scene.route.centerline, dtype=np.float64),
-        float(scene.route.speed_limit),
-        context,
-        tracks,
-        red[:, 0],
+    reference = prepared.rows
+    pair = ego_progress(
+        np.array([reference.progress[0], rows.progress[0]]),
+        np.array([reference.multiplier[0], rows.multiplier[0]]),
         config,
     )
-    clock = _tick(timings, "reference_proposals", clock)
-
-    # One batched simulation: PDM-Closed's 15 proposals (5 s), then the agent, the
-    # human and (for EC) the agent's previous plan (4 s each).
-    start_pose = start[[State.X, State.Y, State.HEADING]]
-    plans = [poses, np.asarray(scene.human_poses, dtype=np.float64)]
-    starts = [start, start]
-    plan_starts = [start_pose, start_pose]
-    has_previous = previous_poses is not None and float(scene.ego.times[0]) <= -(
-        config.ec_frame_offset * config.dt
-    ) + 1e-9
-    if has_previous:
-        previous_start = initial_state(scene.ego, -config.ec_frame_offset * config.dt)
-        plans.append(previous_poses)
-        starts.append(previous_start)
-        plan_starts.append(previous_start[[State.X, State.Y, State.HEADING]])
-    plan_times = np.asarray(config.plan_times)
-    references = np.concatenate(
-        [
-            plan_to_reference(origin, plan[None], plan_times, config.dt, steps)
-            for origin, plan in zip(plan_starts, plans, strict=True)
-        ]
-    )
-    all_starts = np.concatenate(
-        [np.broadcast_to(start, (len(proposals.poses), NUM_STATE)), np.stack(starts)]
-    )
-    pdm_states, states = simulate(all_starts, [proposals.poses, references], config)
-    clock = _tick(timings, "simulation", clock)
-    chosen = select_proposal(proposals, pdm_states, history, context, config, timings)
-    # The reference row is the selected proposal's simulated first 4 s.
-    states = np.concatenate([chosen.states[chosen.best : chosen.best + 1, :steps], states])
-
-    rows = evaluate_rows(states[:3], context, tracks, red, history, config, timings)
-    clock = process_time()
-    pair = ego_progress(rows.progress[:2], rows.multiplier[:2], config)
-    human_ep = ego_progress(rows.progress[2:3], rows.multiplier[2:3], config)[0]
+    human_ep = ego_progress(reference.progress[1:2], reference.multiplier[1:2], config)[0]
     ec = math.nan
-    if has_previous:
-        ec = float(extended_comfort(states[1:2], states[3:4], config)[0])
-    clock = _tick(timings, "ec", clock)
-
-    agent = _metrics(rows, 1, pair[1], ec)
-    human = _metrics(rows, 2, human_ep)
+    if previous_states is not None:
+        ec = float(extended_comfort(agent_states[None], previous_states[None], config)[0])
+    _tick(timings, "ec", clock)
+    agent = _metrics(rows, 0, pair[1], ec)
+    human = _metrics(reference, 1, human_ep)
+    scene = prepared.scene
     filtered = human_filter(agent, human) if scene.human_filter else agent
+    start_pose = prepared.start[[State.X, State.Y, State.HEADING]]
     return TokenScore(
         token=scene.token,
         valid=True,
         agent=agent,
-        reference=_metrics(rows, 0, pair[0]),
+        reference=_metrics(reference, 0, pair[0]),
         human=human,
         filtered=filtered,
         score=epdms(filtered, config),
-        progress=float(rows.progress[1]),
+        progress=float(rows.progress[0]),
         final_pose=tuple(float(v) for v in relative_to_absolute(start_pose, poses[-1])),
     )
+
+
+def _invalid(scene: object, error: Exception) -> TokenScore:
+    message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
+    return TokenScore(token=str(getattr(scene, "token", "?")), valid=False, error=message)
+
+
+# Errors that make one token unscorable; anything else is a bug and propagates.
+TOKEN_ERRORS = (ValueError, ArithmeticError, IndexError, TypeError, AttributeError,
+                np.linalg.LinAlgError)
+
+
+def _score_chunk(
+    scenes: Sequence[Scene],
+    plans: Sequence[np.ndarray],
+    previous_plans: Sequence[np.ndarray | None],
+    prepared: Sequence[PreparedToken | None],
+    config: ScoringConfig,
+    timings: dict[str, float] | None,
+) -> list[TokenScore]:
+    """Score tokens with one batched simulation of every plan that needs one."""
+    results: list[TokenScore | None] = [None] * len(scenes)
+    setups: dict[int, _Setup] = {}
+    proposals: dict[int, PdmProposals] = {}
+    agents: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+    for index, scene in enumerate(scenes):
+        clock = process_time()
+        try:
+            poses = validate_poses("poses", plans[index], config.num_plan_poses)
+            previous = previous_plans[index]
+            if previous is not None:
+                previous = validate_poses("previous_poses", previous, config.num_plan_poses)
+            ready = prepared[index]
+            if ready is None:
+                setup = _setup(scene, config, None)
+                clock = _tick(timings, "prepare", clock)
+                proposals[index] = pdm_closed_proposals(
+                    setup.start,
+                    np.asarray(scene.route.centerline, dtype=np.float64),
+                    float(scene.route.speed_limit),
+                    setup.context,
+                    setup.tracks,
+                    setup.red[:, 0],
+                    config,
+                )
+                _tick(timings, "reference_proposals", clock)
+            else:
+                setup = _Setup(ready.scene, ready.context, ready.tracks, ready.red, ready.start,
+                               ready.previous_start, ready.history)
+            setups[index] = setup
+            if setup.previous_start is None:
+                previous = None
+            agents[index] = (poses, previous)
+        except TOKEN_ERRORS as error:
+            results[index] = _invalid(scene, error)
+
+    # One simulation loop for all of them: 5 s proposals in one group, 4 s plans in another.
+    clock = process_time()
+    long_rows, long_starts, short_rows, short_starts = [], [], [], []
+    slots: dict[int, dict[str, object]] = {}
+    long_count = 0
+    for index, setup in setups.items():
+        slot: dict[str, object] = {}
+        if index in proposals:
+            count = len(proposals[index].poses)
+            slot["proposals"] = slice(long_count, long_count + count)
+            long_count += count
+            long_rows.append(proposals[index].poses)
+            long_starts.append(np.broadcast_to(setup.start, (count, NUM_STATE)))
+            slot["human"] = len(short_starts)
+            short_rows.append(_reference_poses(
+                setup.start, np.asarray(setup.scene.human_poses, np.float64), config))
+            short_starts.append(setup.start)
+        poses, previous = agents[index]
+        slot["agent"] = len(short_starts)
+        short_rows.append(_reference_poses(setup.start, poses, config))
+        short_starts.append(setup.start)
+        if previous is not None:
+            slot["previous"] = len(short_starts)
+            short_rows.append(_reference_poses(setup.previous_start, previous, config))
+            short_starts.append(setup.previous_start)
+        slots[index] = slot
+    groups, starts = [], []
+    if long_rows:
+        groups.append(np.concatenate(long_rows))
+        starts.append(np.concatenate(long_starts))
+    if short_rows:
+        groups.append(np.stack(short_rows))
+        starts.append(np.stack(short_starts))
+    simulated = simulate(np.concatenate(starts), groups, config) if groups else []
+    long_states = simulated[0] if long_rows else None
+    short_states = simulated[-1] if short_rows else None
+    _tick(timings, "simulation", clock)
+
+    for index, setup in setups.items():
+        slot = slots[index]
+        try:
+            ready = prepared[index]
+            if ready is None:
+                ready = _prepared_from(
+                    setup, proposals[index], long_states[slot["proposals"]],
+                    short_states[slot["human"]], config, timings,
+                )
+            poses, previous = agents[index]
+            previous_states = short_states[slot["previous"]] if "previous" in slot else None
+            results[index] = _finish(
+                ready, poses, short_states[slot["agent"]], previous_states, config, timings
+            )
+        except TOKEN_ERRORS as error:
+            results[index] = _invalid(setup.scene, error)
+    return [row for row in results if row is not None]
+
+
+def _prepared_from(
+    setup: _Setup,
+    proposals: PdmProposals,
+    proposal_states: np.ndarray,
+    human_states: np.ndarray,
+    config: ScoringConfig,
+    timings: dict[str, float] | None,
+) -> PreparedToken:
+    chosen = select_proposal(
+        proposals, proposal_states, setup.history, setup.context, config, timings
+    )
+    # The reference row is the selected proposal's simulated first 4 s.
+    reference_states = chosen.states[chosen.best, : config.num_steps]
+    rows = evaluate_rows(
+        np.stack([reference_states, human_states]), setup.context, setup.tracks, setup.red,
+        setup.history, config, timings, "human_reference_",
+    )
+    return PreparedToken(
+        scene=setup.scene,
+        context=setup.context,
+        tracks=setup.tracks,
+        red=setup.red,
+        start=setup.start,
+        previous_start=setup.previous_start,
+        history=setup.history,
+        reference=chosen,
+        reference_states=reference_states,
+        rows=rows,
+    )
+
+
+def prepare_token(scene: Scene, config: ScoringConfig = DEFAULT_CONFIG) -> PreparedToken:
+    """Simulate and score the planner-independent parts of a token once (PDM-Closed's
+    reference and the human log); pass the result to ``score_token(..., prepared=...)``.
+
+    Raises ValueError naming the malformed field of a bad scene.
+    """
+    setup = _setup(scene, config, None)
+    proposals = pdm_closed_proposals(
+        setup.start,
+        np.asarray(scene.route.centerline, dtype=np.float64),
+        float(scene.route.speed_limit),
+        setup.context,
+        setup.tracks,
+        setup.red[:, 0],
+        config,
+    )
+    count = len(proposals.poses)
+    human = _reference_poses(setup.start, np.asarray(scene.human_poses, np.float64), config)
+    starts = np.concatenate([np.broadcast_to(setup.start, (count, NUM_STATE)), setup.start[None]])
+    long_states, human_states = simulate(starts, [proposals.poses, human[None]], config)
+    return _prepared_from(setup, proposals, long_states, human_states[0], config, None)
 
 
 def score_token(
@@ -196,7 +394,7 @@ def score_token(
     *,
     previous_poses: np.ndarray | None = None,
     config: ScoringConfig = DEFAULT_CONFIG,
-    context: MapContext | None = None,
+    prepared: PreparedToken | None = None,
     timings: dict[str, float] | None = None,
 ) -> TokenScore:
     """EPDMS row of one token.
@@ -208,21 +406,13 @@ def score_token(
         previous_poses: (8, 3) the same planner's output 0.5 s earlier (in the ego frame
             at t = -0.5 s), for EC; None drops EC and its weight.
         config: constants.
-        context: a prepared map (``prepare_map(scene)``) to reuse across planners.
-        timings: optional dict accumulating seconds per stage (benchmarks).
+        prepared: ``prepare_token(scene)`` to reuse PDM-Closed and the human log across
+            planners (None: computed here).
+        timings: optional dict accumulating CPU seconds per stage (benchmarks).
     Returns:
         the row; ``valid`` False with ``error`` set when the token cannot be scored.
     """
-    try:
-        return _score(scene, poses, previous_poses, config, context, timings)
-    except ValueError as error:
-        return TokenScore(token=str(getattr(scene, "token", "?")), valid=False, error=str(error))
-    except (ArithmeticError, IndexError, TypeError, AttributeError, np.linalg.LinAlgError) as error:
-        return TokenScore(
-            token=str(getattr(scene, "token", "?")),
-            valid=False,
-            error=f"{type(error).__name__}: {error}",
-        )
+    return _score_chunk([scene], [poses], [previous_poses], [prepared], config, timings)[0]
 
 
 def score_tokens(
@@ -230,22 +420,37 @@ def score_tokens(
     plans: Sequence[np.ndarray],
     *,
     previous_plans: Sequence[np.ndarray | None] | None = None,
+    prepared: Sequence[PreparedToken | None] | None = None,
     config: ScoringConfig = DEFAULT_CONFIG,
+    batch_size: int = 32,
     progress: bool = True,
+    timings: dict[str, float] | None = None,
 ) -> list[TokenScore]:
-    """Score a split token by token (bad tokens come back invalid, the rest are scored)."""
-    if len(plans) != len(scenes):
-        raise ValueError(f"{len(plans)} plans for {len(scenes)} scenes; give one plan per scene")
-    previous = previous_plans if previous_plans is not None else [None] * len(scenes)
-    if len(previous) != len(scenes):
-        raise ValueError(f"{len(previous)} previous plans for {len(scenes)} scenes")
-    iterator = zip(scenes, plans, previous, strict=True)
-    return [
-        score_token(scene, plan, previous_poses=prev, config=config)
-        for scene, plan, prev in tqdm(
-            iterator, total=len(scenes), desc="EPDMS", disable=not progress, leave=False
+    """Score a split: bad tokens come back invalid, the rest are scored.
+
+    Tokens are processed in chunks of ``batch_size`` whose simulations (PDM-Closed
+    proposals, human logs, plans) run in one batched loop; results equal
+    ``score_token`` one by one.
+    """
+    count = len(scenes)
+    if len(plans) != count:
+        raise ValueError(f"{len(plans)} plans for {count} scenes; give one plan per scene")
+    previous = list(previous_plans) if previous_plans is not None else [None] * count
+    ready = list(prepared) if prepared is not None else [None] * count
+    if len(previous) != count or len(ready) != count:
+        raise ValueError(
+            f"{len(previous)} previous plans and {len(ready)} prepared tokens for {count} scenes"
         )
-    ]
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    rows: list[TokenScore] = []
+    chunks = range(0, count, batch_size)
+    for begin in tqdm(chunks, desc="EPDMS", disable=not progress or count <= batch_size,
+                      leave=False):
+        end = min(begin + batch_size, count)
+        rows += _score_chunk(scenes[begin:end], plans[begin:end], previous[begin:end],
+                             ready[begin:end], config, timings)
+    return rows
 
 
 def pdm_closed_plan(scene: Scene, config: ScoringConfig = DEFAULT_CONFIG) -> np.ndarray:
@@ -274,10 +479,12 @@ def invalid_rows(rows: Sequence[TokenScore]) -> list[TokenScore]:
 
 
 __all__ = [
+    "PreparedToken",
     "epdms",
     "human_filter",
     "invalid_rows",
     "pdm_closed_plan",
+    "prepare_token",
     "score_token",
     "score_tokens",
 ]
