@@ -22,7 +22,13 @@ import numpy as np  # noqa: E402
 import scipy  # noqa: E402
 import shapely  # noqa: E402
 
-from eval.scoring import RedLights, Scene, score_token  # noqa: E402
+from eval.scoring import (  # noqa: E402
+    RedLights,
+    Scene,
+    prepare_token,
+    score_token,
+    score_tokens,
+)
 from eval.scoring import synthetic as syn  # noqa: E402
 from eval.scoring.inputs import ObjectKind  # noqa: E402
 
@@ -95,24 +101,49 @@ def main() -> None:
 
     for scene, plan, previous in tokens[:3]:  # warm-up (caches, imports)
         score_token(scene, plan, previous_poses=previous)
+    scenes = [t[0] for t in tokens]
+    plans = [t[1] for t in tokens]
+    previous_plans = [t[2] for t in tokens]
 
-    rates, wall_rates, stage_totals = [], [], {}
+    def one_by_one(timings: dict[str, float]) -> list:
+        return [score_token(s, p, previous_poses=q, timings=timings) for s, p, q in tokens]
+
+    def batched(timings: dict[str, float]) -> list:
+        return score_tokens(scenes, plans, previous_plans=previous_plans, batch_size=32,
+                            progress=False, timings=timings)
+
+    prepared = [prepare_token(scene) for scene in scenes]
+
+    def warm(timings: dict[str, float]) -> list:
+        return score_tokens(scenes, plans, previous_plans=previous_plans, prepared=prepared,
+                            batch_size=32, progress=False, timings=timings)
+
+    modes = {
+        "full, token by token": one_by_one,
+        "full, batched x32": batched,
+        "cached reference": warm,
+    }
+    rates: dict[str, list[float]] = {name: [] for name in modes}
+    wall_rates: dict[str, list[float]] = {name: [] for name in modes}
+    stage_totals: dict[str, float] = {}
     for _ in range(args.repeats):
-        timings: dict[str, float] = {}
-        start, start_cpu = time.perf_counter(), time.process_time()
-        for scene, plan, previous in tokens:
-            row = score_token(scene, plan, previous_poses=previous, timings=timings)
-            if not row.valid:
-                raise SystemExit(f"benchmark token failed: {row.error}")
-        cpu = time.process_time() - start_cpu
-        wall = time.perf_counter() - start
-        rates.append(len(tokens) / cpu)
-        wall_rates.append(len(tokens) / wall)
-        for name, value in timings.items():  # CPU seconds per stage
-            stage_totals[name] = stage_totals.get(name, 0.0) + value
+        for name, run in modes.items():
+            timings: dict[str, float] = {}
+            start, start_cpu = time.perf_counter(), time.process_time()
+            rows = run(timings)
+            cpu = time.process_time() - start_cpu
+            wall = time.perf_counter() - start
+            bad = [row.error for row in rows if not row.valid]
+            if bad:
+                raise SystemExit(f"benchmark token failed: {bad[0]}")
+            rates[name].append(len(tokens) / cpu)
+            wall_rates[name].append(len(tokens) / wall)
+            if name == "full, token by token":
+                for stage, value in timings.items():  # CPU seconds per stage
+                    stage_totals[stage] = stage_totals.get(stage, 0.0) + value
     gflops = matmul_gflops()
 
-    print(f"EPDMS scorer, {len(tokens)} tokens x {args.repeats} runs, 1 thread")
+    print(f"EPDMS scorer, {len(tokens)} tokens x {args.repeats} runs per mode, 1 thread")
     print(f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
           f"shapely {shapely.__version__}, cpu {platform.processor() or platform.machine()}, "
           f"load avg {os.getloadavg()[0]:.1f}, fp32 matmul 512^3 {gflops:.0f} GFLOP/s")
@@ -121,33 +152,44 @@ def main() -> None:
     total = sum(stage_totals.values())
     print(f"{'stage':<14}{'cpu ms/token':>13}{'share':>8}")
     metrics = ["map_areas", "nc", "dac_ddc", "tlc", "ep", "ttc", "lk", "hc"]
+
+    def both(name: str) -> list[str]:  # agent row + (PDM-Closed choice, human) rows
+        return [name, f"human_reference_{name}"]
+
     groups = {
         "prepare": ["prepare"],
         "simulation": ["simulation"],
         "ref:proposals": ["reference_proposals"],
         "ref:scoring": [f"reference_{m}" for m in metrics],
-        "map areas": ["map_areas"],
-        "NC": ["nc"],
-        "DAC+DDC": ["dac_ddc"],
-        "TLC": ["tlc"],
-        "EP": ["ep"],
-        "TTC": ["ttc"],
-        "LK": ["lk"],
-        "HC": ["hc"],
+        "map areas": both("map_areas"),
+        "NC": both("nc"),
+        "DAC+DDC": both("dac_ddc"),
+        "TLC": both("tlc"),
+        "EP": both("ep"),
+        "TTC": both("ttc"),
+        "LK": both("lk"),
+        "HC": both("hc"),
         "EC": ["ec"],
     }
     per_token = len(tokens) * args.repeats
     for label, names in groups.items():
         value = sum(stage_totals.get(n, 0.0) for n in names)
         print(f"{label:<14}{1e3 * value / per_token:>13.2f}{100 * value / total:>7.1f}%")
-    print("(ref:* = PDM-Closed: building its 15 proposals, and scoring them; the metric rows"
-          " below score agent + PDM-Closed's choice + human together; simulation covers all"
-          " 18 plans in one batch)")
-    median = float(np.median(rates))
-    print(f"wall clock: {np.median(wall_rates):.1f} tokens/s (shared machine, see load)")
-    print(f"summary: {median:.1f} tokens/s per core (CPU time, median of {args.repeats}), "
-          f"{1e3 / median:.1f} ms/token, {median / TARGET_TOKENS_PER_SECOND:.2f}x the "
-          f"{TARGET_TOKENS_PER_SECOND:.0f} tokens/s target")
+    print("(stages of the full score, token by token. ref:* = PDM-Closed: building its 15"
+          " proposals, and scoring them; the metric rows score the agent, PDM-Closed's choice"
+          " and the human log; simulation runs all 18 plans of a token in one batch)")
+    print(f"{'mode':<24}{'tokens/s/core':>14}{'ms/token':>10}{'wall tok/s':>12}"
+          f"{'vs target':>11}")
+    for name in modes:
+        rate = float(np.median(rates[name]))
+        print(f"{name:<24}{rate:>14.1f}{1e3 / rate:>10.1f}{np.median(wall_rates[name]):>12.1f}"
+              f"{rate / TARGET_TOKENS_PER_SECOND:>10.2f}x")
+    full = float(np.median(rates["full, token by token"]))
+    fast = float(np.median(rates["full, batched x32"]))
+    cached = float(np.median(rates["cached reference"]))
+    print(f"summary: full score {full:.1f} tokens/s per core token by token, {fast:.1f} batched"
+          f" ({fast / full:.2f}x), {cached:.1f} with the reference cached ({cached / full:.2f}x);"
+          f" target {TARGET_TOKENS_PER_SECOND:.0f} (CPU time, median of {args.repeats})")
 
 
 if __name__ == "__main__":

@@ -287,3 +287,13 @@ def test_initial_state_reads_the_history() -> None:
     state = initial_state(history, -0.5)
     assert state[State.X] == pytest.approx(-5.0)
     assert state[State.VX] == pytest.approx(10.0)
+
+
+def test_driving_against_traffic_inside_a_junction_is_not_counted() -> None:
+    speed = 7.0 / 1.1
+    base = syn.scene(speed=speed, junction=(-10.0, 60.0), human_filter=False)
+    scene = with_ego(base, speed, 0.5 * LANE)
+    plan = syn.constant_speed_plan(speed)
+    assert score_token(scene, plan).agent.ddc == 1.0
+    counting = ScoringConfig(driving_direction_skip_intersections=False)
+    assert score_token(scene, plan, config=counting).agent.ddc == 0.0

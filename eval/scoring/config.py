@@ -69,6 +69,9 @@ class ScoringConfig:
     driving_direction_horizon: float = 1.0  # [s]
     driving_direction_compliance_threshold: float = 2.0  # [m]
     driving_direction_violation_threshold: float = 6.0  # [m]
+    # Oncoming progress inside an INTERSECTION is not counted (project spec); False counts
+    # every oncoming step, as the NAVSIM v2.2 scorer's DDC does.
+    driving_direction_skip_intersections: bool = True
 
     # Ego progress.
     progress_distance_threshold: float = 5.0  # [m] PDMScorerConfig (v2)
@@ -86,6 +89,9 @@ class ScoringConfig:
     max_abs_lon_jerk: float = 4.13  # [m/s^3]
     max_abs_yaw_rate: float = 0.95  # [rad/s]
     comfort_decimals: int = 8  # np.round after each filter
+    # HC smooths lon/lat acceleration over the whole series and differentiates jerk over
+    # the whole series (NAVSIM's _compute_* pass window_length=n_time); the defaults below
+    # apply to the jerk's inner smoothing and to EC's features.
     acceleration_window: int = 8  # _extract_ego_acceleration default
     jerk_window: int = 15  # _extract_ego_jerk default (used by EC)
     yaw_window: int = 5  # _approximate_derivatives default

@@ -262,7 +262,9 @@ def driving_direction_compliance(
     centre = coords[:, :, CENTER]
     progress = np.zeros(centre.shape[:2])
     progress[:, 1:] = np.linalg.norm(np.diff(centre, axis=1), axis=-1)
-    counted = areas.oncoming & ~areas.centre_in_intersection
+    counted = areas.oncoming
+    if config.driving_direction_skip_intersections:
+        counted = counted & ~areas.centre_in_intersection
     progress[~counted] = 0.0
     horizon = int(round(config.driving_direction_horizon / config.dt))
     cumulative = np.concatenate([np.zeros((len(progress), 1)), np.cumsum(progress, axis=1)], 1)
