@@ -29,17 +29,18 @@ from eval import adapter
 from eval.conditions import NOMINAL, Condition
 from eval.report import HUMAN_LOG, PDM_CLOSED, Evaluation, StageSummary
 from eval.scoring import (
-    MapContext,
+    PreparedToken,
     Scene,
+    ScoringConfig,
     TokenScore,
     TwoStageGroup,
     metric_means,
     one_stage,
-    pdm_closed_plan,
-    prepare_map,
-    score_token,
+    prepare_token,
+    score_tokens,
     two_stage,
 )
+from eval.scoring.pdm_closed import trajectory_to_plan
 
 # Fixed evaluation batch: every batch (the last one padded) has this size, so the jitted
 # planner compiles once per split.
@@ -51,7 +52,10 @@ class ScoredSplit:
     """An open split with its scorer inputs, built once and shared by every planner.
 
     split: `scenes.dataset.Split`. name: a short name for tables (the directory name).
-    scenes / contexts: the scorer's Scene and prepared map of each token (index order).
+    scenes: the scorer's Scene of each token (index order). prepared: the scorer's
+      planner-independent part of each token (PDM-Closed reference and human log,
+      simulated once and shared by every planner); None where the scene cannot be scored
+      (its rows then come back invalid with the reason).
     two_stage: the manifest's flag. scored: indices of the tokens whose scores are
     reported (one-stage: all; two-stage: stage-1 and stage-2 tokens that are not only
     predecessors).
@@ -60,14 +64,15 @@ class ScoredSplit:
     split: Any
     name: str
     scenes: tuple[Scene, ...]
-    contexts: tuple[MapContext, ...]
+    prepared: tuple[PreparedToken | None, ...]
     two_stage: bool
     scored: np.ndarray
 
     @staticmethod
     def open(directory: str | os.PathLike, *, name: str | None = None,
              progress: bool = False) -> ScoredSplit:
-        """Open the split in `directory` and build its scorer inputs.
+        """Open the split in `directory`, build its scorer inputs and prepare every token
+        (this runs PDM-Closed once per token).
 
         ValueError naming the directory if it is not a finished split.
         """
@@ -81,12 +86,15 @@ class ScoredSplit:
             )
         split = open_split(directory)
         roadmap = split.roadmap()
-        scenes, contexts = [], []
-        for index in tqdm(range(len(split)), desc=f"scenes {directory.name}", unit="token",
+        scenes, prepared = [], []
+        for index in tqdm(range(len(split)), desc=f"prepare {directory.name}", unit="token",
                           disable=not progress, leave=False):
             scene = adapter.scene(roadmap, split.token(index))
             scenes.append(scene)
-            contexts.append(prepare_map(scene))
+            try:
+                prepared.append(prepare_token(scene))
+            except ValueError:
+                prepared.append(None)  # scored later as an invalid row naming the problem
         arrays = split.arrays
         two = bool(split.manifest.get("two_stage", False))
         if two:
@@ -97,7 +105,7 @@ class ScoredSplit:
             split=split,
             name=name or directory.name,
             scenes=tuple(scenes),
-            contexts=tuple(contexts),
+            prepared=tuple(prepared),
             two_stage=two,
             scored=scored,
         )
@@ -216,22 +224,16 @@ def score_plans(
             f"plans have shape {poses.shape}, expected ({len(split)}, 8, 3) for split "
             f"{split.name!r}"
         )
-    prev = split.prev_index
-    rows = []
-    for index in tqdm(range(len(split)), desc=f"EPDMS {split.name}", unit="token",
-                      disable=not progress, leave=False):
-        previous = poses[prev[index]] if prev[index] >= 0 else None
-        if previous is not None and not np.all(np.isfinite(previous)):
-            previous = None  # no usable earlier plan (a reference that failed): EC dropped
-        rows.append(
-            score_token(
-                split.scenes[index],
-                poses[index],
-                previous_poses=previous,
-                context=split.contexts[index],
-            )
-        )
-    return rows
+    previous: list[np.ndarray | None] = []
+    for index in split.prev_index:
+        earlier = poses[index] if index >= 0 else None
+        if earlier is not None and not np.all(np.isfinite(earlier)):
+            earlier = None  # no usable earlier plan (a reference that failed): EC dropped
+        previous.append(earlier)
+    return score_tokens(
+        split.scenes, list(poses), previous_plans=previous, prepared=split.prepared,
+        progress=progress,
+    )  # fmt: skip
 
 
 def two_stage_groups(split: ScoredSplit, rows: Sequence[TokenScore]) -> list[TwoStageGroup]:
@@ -354,13 +356,12 @@ def reference_plans(split: ScoredSplit, which: str, *, progress: bool = False) -
         return np.stack([scene.human_poses for scene in split.scenes])
     if which != PDM_CLOSED:
         raise ValueError(f"unknown reference {which!r}; use {PDM_CLOSED!r} or {HUMAN_LOG!r}")
+    config = ScoringConfig()
     out = np.full((len(split), 8, 3), np.nan)
-    for index, scene in enumerate(tqdm(split.scenes, desc="PDM-Closed", unit="token",
-                                       disable=not progress, leave=False)):
-        try:
-            out[index] = pdm_closed_plan(scene)
-        except ValueError:
-            continue
+    for index, ready in enumerate(split.prepared):
+        if ready is not None:
+            # The reference the token was prepared with: PDM-Closed's selected proposal.
+            out[index] = trajectory_to_plan(ready.start, ready.reference.trajectory, config)
     return out
 
 

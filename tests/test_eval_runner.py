@@ -1,0 +1,203 @@
+"""Evaluation runner and CLI on a real netgenerate grid: SUMO traffic, a memory bank, a
+tiny PriorEye planner trained for a few steps and restored from its orbax checkpoint.
+
+The runner's numbers are checked against the scorer called directly and against
+aggregations written out in the test."""
+
+import json
+import math
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval import adapter, conditions, report, runner
+from eval.scoring import score_token
+from memory_bank.networks import netgenerate
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from scenes.__main__ import main as scenes_main
+    from train.config import load_file, override
+    from train.trainer import train_and_evaluate
+
+    root = tmp_path_factory.mktemp("eval_world")
+    net = netgenerate(
+        root, "grid", grid_number=3, grid_length=100, default_lanenumber=2, tls_guess=True
+    )
+    common = ["--network", str(net), "--rate", "0.5", "--quiet"]
+    assert scenes_main(["build-bank", "--out", str(root / "bank"), "--network", str(net),
+                        "--quiet"]) == 0
+    assert scenes_main(["generate", "--split", "test", "--tokens", "12", "--window", "10", "30",
+                        "--out", str(root / "test"), *common]) == 0
+    assert scenes_main(["generate", "--split", "hard", "--seed", "2", "--two-stage",
+                        "--stage2-per-group", "2", "--tokens", "2", "--window", "10", "25",
+                        "--out", str(root / "hard"), *common]) == 0
+    config = override(load_file(str(REPO / "train/configs/tiny.py")), "optim.total_steps=3")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train_and_evaluate(config, root / "run", split_dir=root / "test",
+                           bank_dir=root / "bank", progress=False)
+    planner = runner.load_planner(root / "run")
+    return {
+        "root": root,
+        "planner": planner,
+        "test": runner.ScoredSplit.open(root / "test"),
+        "hard": runner.ScoredSplit.open(root / "hard"),
+    }
+
+
+@pytest.fixture(scope="module")
+def nominal(world):
+    out = {}
+    for name in ("test", "hard"):
+        out[name] = runner.evaluate(
+            world["planner"], world[name], bank_dir=world["root"] / "bank", batch_size=8
+        )
+    return out
+
+
+def _direct_rows(split, poses):
+    """The scorer called directly on scenes built here, with the predecessor's plan."""
+    rows = []
+    for index in range(len(split)):
+        token = split.split.token(index)
+        scene = adapter.scene(split.split.roadmap(), token)
+        previous = poses[token.prev_index] if token.prev_index >= 0 else None
+        rows.append(score_token(scene, poses[index], previous_poses=previous))
+    return rows
+
+
+def test_one_stage_numbers_match_the_scorer(world, nominal):
+    split = world["test"]
+    evaluation, rows, plans = nominal["test"]
+    direct = _direct_rows(split, plans.poses)
+    assert all(r.valid for r in direct)
+    for mine, theirs in zip(rows, direct, strict=True):
+        assert mine.score == pytest.approx(theirs.score, abs=1e-12)
+        assert mine.filtered == theirs.filtered
+    assert evaluation.epdms == pytest.approx(np.mean([r.score for r in direct]), abs=1e-12)
+    stage = evaluation.stages[0]
+    assert stage.stage == "S1" and stage.tokens == len(split)
+    for name in report.METRIC_NAMES:
+        values = [getattr(r.filtered, name) for r in direct]
+        values = [v for v in values if not math.isnan(v)]
+        assert stage.metrics[name] == pytest.approx(np.mean(values), abs=1e-12)
+    # The table prints those numbers in percent.
+    table = report.table1([evaluation], split=split.name)
+    assert table.rows[0][-1].mean == pytest.approx(evaluation.epdms)
+    assert f"{100 * evaluation.epdms:.1f}" in report.to_text(table)
+    # EC needs the plan 0.5 s earlier: NaN exactly on the first token of each run.
+    prev = split.prev_index
+    for index, row in enumerate(rows):
+        assert math.isnan(row.filtered.ec) == (prev[index] < 0)
+
+
+def test_two_stage_aggregate_by_hand(world, nominal):
+    split = world["hard"]
+    evaluation, rows, _ = nominal["hard"]
+    arrays = split.split.arrays
+    stage, group, is_prev = arrays["stage"], arrays["group"], arrays["is_prev"]
+    prev, pose = split.prev_index, arrays["ego_pose"]
+
+    def weighted(anchor, members):
+        d2 = np.array([np.sum((pose[j, :2] - np.array(rows[anchor].final_pose[:2])) ** 2)
+                       for j in members])
+        w = np.exp(-d2 / (2 * 0.1))
+        w = w / w.sum() if w.sum() > 1e-12 else np.full(len(members), 1 / len(members))
+        return float(np.sum(w * np.array([rows[j].score for j in members])))
+
+    entries = []
+    for original in np.flatnonzero((stage == 1) & ~is_prev):
+        now = np.flatnonzero((stage == 2) & (group == original) & ~is_prev)
+        earlier = [int(prev[j]) for j in now]
+        first = rows[original].score * weighted(original, now)
+        second = rows[prev[original]].score * weighted(prev[original], earlier)
+        entries.append(0.5 * (first + second))
+    assert len(entries) == 2
+    assert evaluation.epdms == pytest.approx(np.mean(entries), abs=1e-12)
+    names = [s.stage for s in evaluation.stages]
+    assert names == ["S1", "S2"]
+    assert evaluation.stages[0].tokens == 2 and evaluation.stages[1].tokens == 4
+    s2 = [rows[j].score for j in np.flatnonzero((stage == 2) & ~is_prev)]
+    assert evaluation.stages[1].score == pytest.approx(np.mean(s2), abs=1e-12)
+
+
+def test_batching_and_determinism(world, nominal):
+    split = world["test"]
+    _, _, plans = nominal["test"]
+    # A batch size that does not divide the split (padded last batch) gives the same plans.
+    again = runner.plan_split(world["planner"], split, bank_dir=world["root"] / "bank",
+                              batch_size=5)
+    np.testing.assert_allclose(again.poses, plans.poses, atol=1e-5)
+    # Attention: masses on P and on valid context are fractions summing to one.
+    p, c = plans.aux["attention_persistent"], plans.aux["attention_context"]
+    assert np.all((p >= 0) & (p <= 1))
+    np.testing.assert_allclose(p + c, 1.0, atol=1e-5)
+    evaluation = nominal["test"][0]
+    assert evaluation.attention_persistent == pytest.approx(float(np.mean(p)), abs=1e-6)
+
+
+def test_corruptions_change_the_plans(world, nominal):
+    split = world["test"]
+    _, _, plans = nominal["test"]
+    bank = world["root"] / "bank"
+    mud = runner.plan_split(world["planner"], split, bank_dir=bank, batch_size=8,
+                            condition=conditions.Condition(sensor="mud_heavy"))
+    assert np.abs(mud.poses - plans.poses).max() > 1e-4
+    spatial = runner.plan_split(world["planner"], split, bank_dir=bank, batch_size=8,
+                                condition=conditions.Condition(prior="spatial"))
+    # 500 m away: the 100 m distance mask drops every context slot, so all attention goes
+    # to the persistent memory (RETRIEVAL.md, prior corruptions).
+    np.testing.assert_allclose(spatial.aux["attention_persistent"], 1.0, atol=1e-5)
+    assert np.abs(spatial.poses - plans.poses).max() > 1e-5
+
+
+def test_reference_rows(world):
+    split = world["test"]
+    human, rows = runner.evaluate_reference(split, report.HUMAN_LOG)
+    direct = _direct_rows(split, np.stack([split.split.token(i).future for i in range(len(split))]))
+    assert human.planner == report.HUMAN_LOG
+    assert human.epdms == pytest.approx(np.mean([r.score for r in direct]), abs=1e-12)
+
+
+def test_cli_help_and_missing_checkpoint(tmp_path):
+    script = str(REPO / "eval" / "epdms.py")
+    shown = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True,
+                           check=False)
+    assert shown.returncode == 0 and "--checkpoint" in shown.stdout and "--split" in shown.stdout
+    missing = tmp_path / "no_such_run"
+    failed = subprocess.run(
+        [sys.executable, script, "--checkpoint", str(missing), "--split", str(tmp_path)],
+        capture_output=True, text=True, check=False,
+    )
+    assert failed.returncode == 2
+    assert "no checkpoint at" in failed.stderr and str(missing) in failed.stderr
+    assert "Traceback" not in failed.stderr
+
+
+def test_cli_end_to_end_matches_the_library(world, nominal, tmp_path):
+    from eval.epdms import main
+
+    out = tmp_path / "report"
+    code = main([
+        "--checkpoint", str(world["root"] / "run"), "--label", "ours",
+        "--split", str(world["root"] / "test"), "--bank", str(world["root"] / "bank"),
+        "--conditions", "nominal,sensor/frost", "--no-references", "--batch-size", "8",
+        "--out", str(out), "--quiet",
+    ])  # fmt: skip
+    assert code == 0
+    records = json.loads((out / "evaluations.json").read_text())
+    by_condition = {r["condition"]: r for r in records}
+    assert set(by_condition) == {"nominal", "sensor/frost"}
+    assert by_condition["nominal"]["epdms"] == pytest.approx(nominal["test"][0].epdms, abs=1e-12)
+    text = (out / "tables.txt").read_text()
+    assert "Table 1" in text and "Table 4" in text and "Frost" in text
+    assert (out / "plots" / "table1_test.png").stat().st_size > 1000
+    assert (out / "csv" / "table4_test.csv").read_text().count("\n") >= 3
