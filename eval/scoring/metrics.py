@@ -142,18 +142,20 @@ def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> Eg
 
     corner = which < 4
     lane_hits = corner & context.is_lane[polygon_index]
-    counts = np.bincount(
-        box_index[lane_hits] * num_polygons + polygon_index[lane_hits],
-        minlength=num_boxes * num_polygons,
-    ).reshape(num_boxes, num_polygons)
-    touched = (counts > 0).sum(axis=1) > 1
-    none_holds_all = np.all(counts != 4, axis=1)
-    multiple_lanes = touched & none_holds_all
+    # Sparse counts of corners per (box, lane): lanes touched, and whether one holds all 4.
+    pairs, corners_in = np.unique(
+        box_index[lane_hits] * num_polygons + polygon_index[lane_hits], return_counts=True
+    )
+    pair_box = pairs // num_polygons
+    touched = np.bincount(pair_box, minlength=num_boxes) > 1
+    holds_all = np.bincount(pair_box[corners_in == 4], minlength=num_boxes) > 0
+    multiple_lanes = touched & ~holds_all
 
     drivable_hits = corner & context.is_drivable[polygon_index]
     covered = np.zeros(num_boxes * 4, dtype=bool)
     covered[box_index[drivable_hits] * 4 + which[drivable_hits]] = True
-    non_drivable = ~covered.reshape(num_boxes, 4).all(axis=1)
+    covered = covered.reshape(num_boxes, 4)
+    non_drivable = ~(covered[:, 0] & covered[:, 1] & covered[:, 2] & covered[:, 3])
 
     centre = which == CENTER
     on_route = np.zeros(num_boxes, dtype=bool)
