@@ -84,7 +84,7 @@ class Objects:
 
     Attributes:
         times: (T,) float64 strictly increasing [s], relative to the token; must cover
-            0 ... 4 s (two-stage and PDM-Closed use up to 5 s when available).
+            0 ... 4 s (PDM-Closed forecasts from the state at t = 0).
         ids: (A,) unique object identifiers.
         kinds: (A,) int, ``ObjectKind`` values.
         pose: (A, T, 3) float64 box centre x, y [m] and heading [rad].
