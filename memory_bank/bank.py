@@ -110,13 +110,22 @@ class MemoryBank:
     def dtype(self) -> str:
         return str(self.embeddings.dtype)
 
-    def embedding(self, nodes: np.ndarray) -> np.ndarray:
-        """float32 [..., Dm] embeddings of node indices ``nodes`` (int [...]), dequantized."""
+    def embedding(self, nodes: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """float32 [..., Dm] embeddings of node indices ``nodes`` (int [...]), dequantized;
+        written into ``out`` (float32 [..., Dm]) when given."""
         nodes = np.asarray(nodes)
-        values = np.asarray(self.embeddings[nodes.reshape(-1)], np.float32)
-        if self.embedding_scale is not None:
-            values *= self.embedding_scale[nodes.reshape(-1)][:, None]
-        return values.reshape(*nodes.shape, self.dim)
+        if out is None:
+            out = np.empty((*nodes.shape, self.dim), np.float32)
+        # A plain-ndarray view of a memory map indexes without np.memmap's per-call overhead.
+        table = np.asarray(self.embeddings)
+        if table.dtype == np.float32:
+            np.take(table, nodes, axis=0, out=out)
+        elif self.embedding_scale is None:
+            out[...] = np.take(table, nodes, axis=0)
+        else:
+            scale = np.take(np.asarray(self.embedding_scale), nodes)[..., None]
+            np.multiply(np.take(table, nodes, axis=0), scale, out=out)
+        return out
 
     def lane_nodes(self, lane: int) -> np.ndarray:
         """int64 node indices of lane ``lane``, in order along the lane."""

@@ -341,9 +341,14 @@ class Retriever:
         nodes = self._nodes_one(x, y, yaw, code)
         return self._assemble_one(x, y, yaw, nodes)
 
-    def retrieve_batch(self, poses: np.ndarray, commands: np.ndarray) -> Priors:
+    def retrieve_batch(self, poses: np.ndarray, commands: np.ndarray, *,
+                       out: Priors | None = None) -> Priors:
         """Priors for B poses: ``poses`` float [B, 3] (x m, y m, yaw rad, map frame),
-        ``commands`` int [B] in 0..3 or one-hot [B, 4]; arrays stacked as [B, N, ...]."""
+        ``commands`` int [B] in 0..3 or one-hot [B, 4]; arrays stacked as [B, N, ...].
+
+        ``out``: Priors of the same shapes and dtypes to fill in place (reusing one buffer
+        across calls saves allocating and first-touching B x N x Dm floats each time).
+        """
         poses = np.asarray(poses, np.float64)
         if poses.ndim != 2 or poses.shape[1] != 3:
             raise ValueError(f"poses must be float [B, 3] (x, y, yaw), got {poses.shape}")
@@ -351,11 +356,17 @@ class Retriever:
             raise ValueError("poses hold NaN or inf; pass finite map-frame x, y (m), yaw (rad)")
         commands = parse_commands(commands, len(poses))
         batch, slots = len(poses), self.num_priors
-        out = Priors(embeddings=np.zeros((batch, slots, self.bank.dim), np.float32),
-                     positions=np.zeros((batch, slots, 2), np.float32),
-                     mask=np.zeros((batch, slots), bool),
-                     lane_ids=np.full((batch, slots), -1, np.int32),
-                     node_ids=np.full((batch, slots), -1, np.int32))
+        shapes = {"embeddings": ((batch, slots, self.bank.dim), np.float32),
+                  "positions": ((batch, slots, 2), np.float32), "mask": ((batch, slots), bool),
+                  "lane_ids": ((batch, slots), np.int32), "node_ids": ((batch, slots), np.int32)}
+        if out is None:
+            out = Priors(**{name: np.empty(shape, dtype) for name, (shape, dtype) in
+                            shapes.items()})
+        for name, (shape, dtype) in shapes.items():
+            array = getattr(out, name)
+            if array.shape != shape or array.dtype != dtype:
+                raise ValueError(f"out.{name} is {array.dtype} {array.shape}, expected "
+                                 f"{np.dtype(dtype)} {shape}")
         for begin in range(0, batch, self.chunk):
             part = slice(begin, min(begin + self.chunk, batch))
             if self.strategy == "proximity":
@@ -439,8 +450,7 @@ class Retriever:
                                     for lane in path])
         dx = self._node_x[nodes] - x
         dy = self._node_y[nodes] - y
-        angle = np.array([yaw])
-        ahead = np.flatnonzero(dx * np.cos(angle) + dy * np.sin(angle) >= 0)
+        ahead = np.flatnonzero(dx * math.cos(yaw) + dy * math.sin(yaw) >= 0)
         if len(ahead) == 0:
             return out
         nodes, dx, dy = nodes[ahead], dx[ahead], dy[ahead]
@@ -463,23 +473,27 @@ class Retriever:
         return out
 
     def _assemble_one(self, x: float, y: float, yaw: float, nodes: np.ndarray) -> Priors:
+        """Priors of node indices int64 [N] (-1 empty) seen from one pose."""
         slots = self.num_priors
         mask = nodes >= 0
-        embeddings = np.zeros((slots, self.bank.dim), np.float32)
-        positions = np.zeros((slots, 2), np.float32)
-        lanes = np.full(slots, -1, np.int32)
-        where = np.flatnonzero(mask)
-        if len(where):
-            picked = nodes[where]
-            embeddings[where] = self.bank.embedding(picked)
-            dx = self._node_x[picked] - x
-            dy = self._node_y[picked] - y
-            angle = np.array([-yaw])
-            cos, sin = np.cos(angle), np.sin(angle)
-            positions[where, 0] = dx * cos - dy * sin
-            positions[where, 1] = dx * sin + dy * cos
-            lanes[where] = self._node_lane[picked]
-        return Priors(embeddings=embeddings, positions=positions, mask=mask, lane_ids=lanes,
+        if not mask.any():
+            return Priors(embeddings=np.zeros((slots, self.bank.dim), np.float32),
+                          positions=np.zeros((slots, 2), np.float32), mask=mask,
+                          lane_ids=np.full(slots, -1, np.int32),
+                          node_ids=nodes.astype(np.int32))
+        empty = ~mask
+        picked = np.where(mask, nodes, 0)
+        embeddings = self.bank.embedding(picked)
+        embeddings[empty] = 0.0
+        cos, sin = math.cos(-yaw), math.sin(-yaw)
+        dx = self._node_x[picked] - x
+        dy = self._node_y[picked] - y
+        positions = np.empty((slots, 2), np.float32)
+        positions[:, 0] = dx * cos - dy * sin
+        positions[:, 1] = dx * sin + dy * cos
+        positions[empty] = 0.0
+        return Priors(embeddings=embeddings, positions=positions, mask=mask,
+                      lane_ids=np.where(mask, self._node_lane[picked], -1).astype(np.int32),
                       node_ids=nodes.astype(np.int32))
 
     # --------------------------------------------------------------------- many poses, arrays
@@ -580,8 +594,10 @@ class Retriever:
         nx = self._node_x[node]
         ny = self._node_y[node]
         x, y = poses[owner, 0], poses[owner, 1]
-        ahead = np.flatnonzero((nx - x) * np.cos(poses[:, 2])[owner]
-                               + (ny - y) * np.sin(poses[:, 2])[owner] >= 0)
+        # math.cos, not np.cos: the scalar path uses it, and the two must agree to the bit.
+        cos = np.array([math.cos(v) for v in poses[:, 2].tolist()])
+        sin = np.array([math.sin(v) for v in poses[:, 2].tolist()])
+        ahead = np.flatnonzero((nx - x) * cos[owner] + (ny - y) * sin[owner] >= 0)
         node, owner, nx, ny = node[ahead], owner[ahead], nx[ahead], ny[ahead]
         if len(node) == 0:
             return nodes
@@ -634,19 +650,25 @@ class Retriever:
         """Write embeddings and ego-frame positions of node indices int64 [b, N] (-1 empty)
         into rows ``part`` of the batch outputs."""
         mask = nodes >= 0
-        rows, cols = np.nonzero(mask)
-        picked = nodes[rows, cols]
+        empty = ~mask
         out.mask[part] = mask
         out.node_ids[part] = nodes
-        if len(picked) == 0:
-            return
         embeddings = out.embeddings[part]
-        embeddings[rows, cols] = self.bank.embedding(picked)
-        dx = self._node_x[picked] - poses[rows, 0]
-        dy = self._node_y[picked] - poses[rows, 1]
-        angle = -poses[:, 2]
-        cos, sin = np.cos(angle)[rows], np.sin(angle)[rows]
+        if not mask.any():
+            embeddings[...] = 0.0
+            out.positions[part] = 0.0
+            out.lane_ids[part] = -1
+            return
+        picked = np.where(mask, nodes, 0)
+        self.bank.embedding(picked, out=embeddings)
+        embeddings[empty] = 0.0
+        yaw = poses[:, 2].tolist()
+        cos = np.array([math.cos(-v) for v in yaw])[:, None]
+        sin = np.array([math.sin(-v) for v in yaw])[:, None]
+        dx = self._node_x[picked] - poses[:, :1]
+        dy = self._node_y[picked] - poses[:, 1:2]
         positions = out.positions[part]
-        positions[rows, cols, 0] = dx * cos - dy * sin
-        positions[rows, cols, 1] = dx * sin + dy * cos
-        out.lane_ids[part][rows, cols] = self._node_lane[picked]
+        positions[..., 0] = dx * cos - dy * sin
+        positions[..., 1] = dx * sin + dy * cos
+        positions[empty] = 0.0
+        out.lane_ids[part] = np.where(mask, self._node_lane[picked], -1)

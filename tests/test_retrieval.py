@@ -361,10 +361,19 @@ def test_batched_equals_single(sumo_graphs):
     graph = sumo_graphs["rand"]
     bank = make_bank(graph, dtype="int8")
     for strategy in ("intention", "proximity"):
-        retriever = Retriever(graph, bank, strategy=strategy)
+        # A small chunk so the batch is processed in several pieces.
+        retriever = Retriever(graph, bank, strategy=strategy, chunk=32)
         poses, commands = random_poses(graph, 120, seed=11)
         batch = retriever.retrieve_batch(poses, np.eye(4)[commands])
         for i in range(len(poses)):
             single = retriever.retrieve(*poses[i], int(commands[i]))
             for field in ("embeddings", "positions", "mask", "lane_ids", "node_ids"):
                 np.testing.assert_array_equal(getattr(batch, field)[i], getattr(single, field))
+        # Filling a reused buffer (with stale values in it) gives the same arrays.
+        buffer = retriever.retrieve_batch(poses[::-1], commands[::-1])
+        filled = retriever.retrieve_batch(poses, commands, out=buffer)
+        assert filled is buffer
+        for field in ("embeddings", "positions", "mask", "lane_ids", "node_ids"):
+            np.testing.assert_array_equal(getattr(filled, field), getattr(batch, field))
+        with pytest.raises(ValueError, match=r"out.embeddings is float32 \(119,"):
+            retriever.retrieve_batch(poses, commands, out=buffer[1:])

@@ -1,0 +1,249 @@
+"""Benchmark: memory bank build, storage, open time, and retrieval latency / throughput.
+
+Runs on the full Berlin network shipped with SUMO (random 768-d embeddings: the encoder is
+not what is timed) and on netgenerate grids of about 1e4, 1e5 and 1e6 bank nodes.
+Prints tables and one summary line; asserts nothing about time (BENCHMARKS.md).
+
+    python bench/retrieval.py            # everything (a few minutes on 2 cores)
+    python bench/retrieval.py --quick    # Berlin only, fewer repeats
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import platform
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from memory_bank import LaneGraph, MemoryBank, Retriever, berlin_network, netgenerate  # noqa: E402
+
+# BENCHMARKS.md targets.
+TARGET_MEDIAN_MS = 0.1
+TARGET_P99_MS = 0.3
+TARGET_QPS = 20_000
+TARGET_FLAT = 1.5
+TARGET_OPEN_MS = 100.0
+TARGET_INT8_RATIO = 1 / 3.9
+TARGET_COSINE = 0.999
+# Paper, supplementary: CPU-side retrieval adds 3.7 ms per sample.
+PAPER_MS = 3.7
+# grid.number for ~1e4, 1e5, 1e6 nodes with 200 m blocks (about 174 nodes per junction).
+GRID_SIZES = {"1e4": 8, "1e5": 24, "1e6": 76}
+
+
+def cpu_model() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def numpy_call_us() -> float:
+    """Median cost (us) of one small numpy call in this process: the unit a query pays ~N of."""
+    a, b = np.random.default_rng(0).random((2, 100))
+    times = []
+    for _ in range(2000):
+        start = time.perf_counter()
+        np.add(a, b)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e6
+
+
+def random_encoder(dim: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return lambda images: rng.standard_normal((len(images), dim)).astype(np.float32)
+
+
+def blank_renderer(poses: np.ndarray) -> np.ndarray:
+    return np.zeros((len(poses), 1, 1, 3), np.uint8)
+
+
+def sample_poses(graph: LaneGraph, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Poses near lanes (as an ego on the road), 1.5 m and 0.3 rad noise, random commands."""
+    rng = np.random.default_rng(seed)
+    vertex = rng.integers(0, len(graph.vertices), count)
+    xy = graph.vertices[vertex] + rng.normal(0.0, 1.5, (count, 2))
+    yaw = graph.vertex_heading[vertex] + rng.normal(0.0, 0.3, count)
+    return np.column_stack([xy, yaw]), rng.integers(0, 4, count)
+
+
+def single_latency(retriever: Retriever, poses, commands, repeats: int) -> tuple[float, float]:
+    """(median, p99) ms of ``retrieve`` over ``repeats`` poses after a warm-up."""
+    for i in range(min(200, len(poses))):
+        retriever.retrieve(*poses[i], int(commands[i]))
+    times = []
+    for i in range(repeats):
+        pose, command = poses[i % len(poses)], int(commands[i % len(poses)])
+        start = time.perf_counter()
+        retriever.retrieve(*pose, command)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1e3), float(np.percentile(times, 99) * 1e3)
+
+
+def batch_rate(retriever: Retriever, poses, commands, batch: int, repeats: int) -> float:
+    """Median queries per second of ``retrieve_batch`` on batches of ``batch`` poses."""
+    retriever.retrieve_batch(poses[:batch], commands[:batch])
+    rates = []
+    for r in range(repeats):
+        begin = (r * batch) % max(1, len(poses) - batch)
+        part = slice(begin, begin + batch)
+        start = time.perf_counter()
+        retriever.retrieve_batch(poses[part], commands[part])
+        rates.append(batch / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
+def timed(function, *args, **kwargs):
+    start = time.perf_counter()
+    result = function(*args, **kwargs)
+    return result, time.perf_counter() - start
+
+
+def open_ms(folder: pathlib.Path, verify: str, repeats: int = 5) -> float:
+    times = []
+    for _ in range(repeats):
+        _, seconds = timed(MemoryBank.load, folder, verify=verify)
+        times.append(seconds)
+    return float(np.median(times) * 1e3)
+
+
+def table(title: str, header: list[str], rows: list[list[str]]) -> None:
+    widths = [max(len(str(c)) for c in column) for column in zip(header, *rows, strict=True)]
+    print(f"\n{title}")
+    print("  ".join(f"{h:<{w}}" for h, w in zip(header, widths, strict=True)))
+    print("  ".join("-" * w for w in widths))
+    for row in rows:
+        print("  ".join(f"{c:<{w}}" for c, w in zip(row, widths, strict=True)))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="Berlin only, fewer repeats")
+    parser.add_argument("--batch", type=int, default=1024, help="poses per batched call")
+    args = parser.parse_args()
+    repeats = 1000 if args.quick else 4000
+    work = pathlib.Path(tempfile.mkdtemp(prefix="bench_retrieval_"))
+    try:
+        return run(args, repeats, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def run(args, repeats: int, work: pathlib.Path) -> int:
+    calibration = numpy_call_us()
+    print(f"CPU: {cpu_model()}; {os.cpu_count()} cores; load average "
+          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}; Python {platform.python_version()}, "
+          f"numpy {np.__version__}; one small numpy call here: {calibration:.2f} us")
+
+    # -------------------------------------------------------------------- Berlin, 768-d
+    graph, parse_s = timed(LaneGraph.from_sumo, berlin_network())
+    bank, build_s = timed(MemoryBank.build, graph, random_encoder(768), blank_renderer,
+                          batch_size=4096, progress=False)
+    rows = []
+    reference = bank.embedding(np.arange(bank.num_nodes)).astype(np.float64)
+    sizes = {}
+    opened = {}
+    for dtype in ("float32", "float16", "int8"):
+        folder = work / f"berlin_{dtype}"
+        _, save_s = timed(bank.with_dtype(dtype).save, folder)
+        sizes[dtype] = sum(f.stat().st_size for f in folder.iterdir())
+        loaded = MemoryBank.load(folder)
+        values = loaded.embedding(np.arange(loaded.num_nodes)).astype(np.float64)
+        cosine = np.einsum("ij,ij->i", values, reference) / (
+            np.linalg.norm(values, axis=1) * np.linalg.norm(reference, axis=1))
+        opened[dtype] = loaded
+        rows.append([dtype, f"{sizes[dtype] / 1e6:.1f}", f"{sizes[dtype] / sizes['float32']:.3f}",
+                     f"{cosine.min():.5f}", f"{save_s * 1e3:.0f}",
+                     f"{open_ms(folder, 'fast'):.2f}", f"{open_ms(folder, 'full', 3):.1f}"])
+    print(f"\nBerlin ({graph.source}): {graph.num_lanes} lanes ({int(graph.is_connector.sum())} "
+          f"connectors), {graph.lane_length.sum() / 1e3:.1f} km, {len(graph.vertices)} vertices; "
+          f"parse {parse_s:.2f} s; bank {bank.num_nodes} nodes x 768, build without encoder "
+          f"{build_s:.2f} s")
+    table("Bank storage (Berlin, 768-d)",
+          ["dtype", "disk MB", "vs f32", "min cosine", "save ms", "open ms (fast)",
+           "open ms (sha256)"], rows)
+
+    poses, commands = sample_poses(graph, 20_000, seed=0)
+    latency_rows = []
+    results = {}
+    for dtype in ("float32", "int8"):
+        for strategy in ("intention", "proximity"):
+            retriever, init_s = timed(Retriever, graph, opened[dtype], strategy=strategy)
+            count = repeats if strategy == "intention" else repeats // 4
+            median, p99 = single_latency(retriever, poses, commands, count)
+            rate = batch_rate(retriever, poses, commands, args.batch,
+                              5 if strategy == "intention" else 2)
+            filled = retriever.retrieve_batch(poses[:2000], commands[:2000]).mask.mean()
+            results[(dtype, strategy)] = (median, p99, rate)
+            latency_rows.append([strategy, dtype, f"{init_s:.2f}", f"{median:.3f}", f"{p99:.3f}",
+                                 f"{median * 1e3 / calibration:.0f}", f"{rate:,.0f}",
+                                 f"{PAPER_MS / median:.0f}x", f"{filled:.2f}"])
+    table(f"Retrieval on Berlin (N=20, batch {args.batch} for q/s)",
+          ["strategy", "bank", "init s", "median ms", "p99 ms", "median / numpy call",
+           "batched q/s", "vs paper 3.7 ms", "slots filled"], latency_rows)
+
+    median, p99, rate = results[("float32", "intention")]
+    checks = {
+        "median <= 0.1 ms": median <= TARGET_MEDIAN_MS,
+        "p99 <= 0.3 ms": p99 <= TARGET_P99_MS,
+        "batched >= 20k q/s": rate >= TARGET_QPS,
+        "int8 <= 1/3.9 of f32": sizes["int8"] / sizes["float32"] <= TARGET_INT8_RATIO,
+    }
+
+    # ------------------------------------------------------------- synthetic grids, 64-d
+    if not args.quick:
+        grid_rows = []
+        medians = {}
+        for label, number in GRID_SIZES.items():
+            path, gen_s = timed(netgenerate, work, "grid", grid_number=number,
+                                grid_length=200.0, name=f"grid_{number}")
+            big, parse_s = timed(LaneGraph.from_sumo, path)
+            path.unlink()
+            big_bank, build_s = timed(MemoryBank.build, big, random_encoder(64), blank_renderer,
+                                      batch_size=65536, progress=False)
+            folder = work / f"grid_{label}"
+            big_bank.save(folder)
+            del big_bank
+            fast = open_ms(folder, "fast")
+            loaded = MemoryBank.load(folder, verify="fast")
+            retriever, init_s = timed(Retriever, big, loaded)
+            grid_poses, grid_commands = sample_poses(big, 20_000, seed=1)
+            median, p99 = single_latency(retriever, grid_poses, grid_commands, repeats)
+            rate = batch_rate(retriever, grid_poses, grid_commands, args.batch, 5)
+            medians[label] = median
+            grid_rows.append([label, f"{loaded.num_nodes:,}", f"{big.num_lanes:,}",
+                              f"{gen_s + parse_s:.1f}", f"{build_s:.1f}", f"{init_s:.1f}",
+                              f"{fast:.2f}", f"{median:.3f}", f"{p99:.3f}", f"{rate:,.0f}"])
+            del retriever, loaded, big
+            shutil.rmtree(folder)
+        table("Synthetic netgenerate grids (200 m blocks, 64-d float32 banks)",
+              ["size", "nodes", "lanes", "net s", "bank s", "init s", "open ms (fast)",
+               "median ms", "p99 ms", "batched q/s"], grid_rows)
+        spread = max(medians.values()) / min(medians.values())
+        print(f"latency spread 1e4 -> 1e6 nodes: {spread:.2f}x")
+        checks["flat within 1.5x"] = spread <= TARGET_FLAT
+        checks["open 1e6 <= 100 ms"] = float(grid_rows[-1][6]) <= TARGET_OPEN_MS
+
+    print("\ntargets: " + "; ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in checks.items()))
+    median, p99, rate = results[("float32", "intention")]
+    print(f"summary: Berlin intention retrieval median {median:.3f} ms, p99 {p99:.3f} ms "
+          f"({PAPER_MS / median:.0f}x under the paper's 3.7 ms), batched {rate:,.0f} q/s; "
+          f"{sum(checks.values())}/{len(checks)} targets met (machine load "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
