@@ -377,14 +377,14 @@ def evaluate_reference(
 
 
 def best_and_worst(
-    split: ScoredSplit, rows: Sequence[TokenScore], count: int = 2
+    split: ScoredSplit, scores: np.ndarray, count: int = 2
 ) -> tuple[list[int], list[int]]:
-    """Token indices of the `count` highest and lowest scored tokens (valid rows only,
-    reported tokens only), best first / worst first."""
-    candidates = [int(i) for i in split.scored if rows[i].valid]
-    ordered = sorted(candidates, key=lambda i: (rows[i].score, i))
+    """Token indices of the `count` highest and lowest scores among the reported tokens
+    (NaN = not scored, skipped), best first / worst first. scores: float [T]."""
+    scores = np.asarray(scores, dtype=np.float64)
+    candidates = [int(i) for i in split.scored if np.isfinite(scores[i])]
+    ordered = sorted(candidates, key=lambda i: (scores[i], i))
     return ordered[::-1][:count], ordered[:count]
-
 
 
 @dataclasses.dataclass(frozen=True)

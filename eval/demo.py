@@ -1,0 +1,330 @@
+"""The whole PriorEye experiment on the embedded Berlin network, end to end.
+
+    python -m eval.demo                 # the `demo` size: <= 20 minutes on 2 CPU cores
+    python -m eval.demo --size full     # every Table 5 configuration, 3 seeds (hours)
+
+Stages, each cached so a rerun resumes where the last one stopped:
+  1. the Berlin memory bank (street views every 5 m, frozen random-feature encoder);
+  2. splits: train, val, test (one-stage, navtest-like), navhard (two-stage);
+  3. training: every configuration of the size, every seed (orbax checkpoints, resumable);
+  4. evaluation: EPDMS under nominal, sensor and prior corruptions (records cached);
+  5. the report: Tables 1, 3, 4, 5 as text, CSV, JSON and PNG, BEV figures of the best
+     and worst navhard scenes, printed and written under `runs/demo/report/`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+
+from eval import conditions, report, report_files
+from eval.demo_config import BASELINE, C_ONLY, PRIOREYE, SIZES, DemoConfig, get_config
+from eval.report import HUMAN_LOG, PDM_CLOSED, Evaluation
+
+SENSOR = tuple(conditions.Condition(sensor=k) for k in conditions.SENSOR_CORRUPTIONS)
+PRIOR = tuple(conditions.Condition(prior=k) for k in conditions.PRIOR_CORRUPTIONS)
+
+
+def say(message: str) -> None:
+    """A stage line on stdout (flushed, so it interleaves with progress bars)."""
+    print(f"[demo] {message}", flush=True)
+
+
+def build_bank(config: DemoConfig, data_dir: pathlib.Path, *, quiet: bool) -> pathlib.Path:
+    """Stage 1: the memory bank of the demo's network (skipped when already built)."""
+    bank = data_dir / "bank"
+    if (bank / "manifest.json").is_file():
+        say(f"bank: cached in {bank}")
+        return bank
+    from scenes.__main__ import main as scenes_main
+
+    argv = ["build-bank", "--network", config.network, "--out", str(bank)]
+    if scenes_main(argv + (["--quiet"] if quiet else [])) != 0:
+        raise RuntimeError(f"building the memory bank failed: python -m scenes {' '.join(argv)}")
+    return bank
+
+
+def build_splits(
+    config: DemoConfig, data_dir: pathlib.Path, *, quiet: bool
+) -> dict[str, pathlib.Path]:
+    """Stage 2: every split of the size (generation skips a split already made with the
+    same settings and resumes a partial one)."""
+    from scenes.dataset import SplitConfig, generate_split
+
+    out = {}
+    for plan in config.splits:
+        target = data_dir / "splits" / plan.name
+        split_config = SplitConfig(
+            split=plan.name,
+            seed=plan.seed,
+            tokens=plan.tokens,
+            two_stage=plan.two_stage,
+            window_s=plan.window_s,
+            insert_rate_per_s=plan.insert_rate_per_s,
+            stage2_per_group=plan.stage2_per_group,
+        )
+        cached = (target / "manifest.json").is_file()
+        generate_split(config.network, split_config, target, progress=not quiet)
+        say(f"split {plan.name}: {'cached' if cached else 'generated'} in {target}")
+        out[plan.name] = target
+    return out
+
+
+def train_config_path(name: str) -> pathlib.Path:
+    """`train/configs/<name>.py` of the installed `train` package."""
+    import train
+
+    return pathlib.Path(train.__file__).resolve().parent / "configs" / f"{name}.py"
+
+
+def run_dir(runs_dir: pathlib.Path, config_name: str, seed: int) -> pathlib.Path:
+    """Workdir of one trained configuration and seed."""
+    return runs_dir / f"{config_name}_seed{seed}"
+
+
+def train_models(
+    config: DemoConfig,
+    splits: dict[str, pathlib.Path],
+    bank: pathlib.Path,
+    runs_dir: pathlib.Path,
+    *,
+    quiet: bool,
+) -> dict[tuple[str, int], pathlib.Path]:
+    """Stage 3: train every model and seed (a finished run is skipped, a partial one
+    resumes from its latest checkpoint)."""
+    from train.config import load_file, override
+    from train.trainer import train_and_evaluate
+
+    out = {}
+    for model in config.models:
+        for seed in config.seeds:
+            workdir = run_dir(runs_dir, model.config, seed)
+            train_config = load_file(f"{train_config_path(model.config)}:{config.train_size}")
+            train_config = override(train_config, f"seed={seed}")
+            if config.train_steps is not None:
+                train_config = override(train_config, f"optim.total_steps={config.train_steps}")
+            steps = train_config.optim.total_steps
+            out[(model.label, seed)] = workdir
+            if (workdir / "checkpoints" / str(steps)).is_dir():
+                say(f"train {model.label} seed {seed}: cached ({steps} steps) in {workdir}")
+                continue
+            say(f"train {model.label} seed {seed}: {steps} steps -> {workdir}")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # orbax's read-only / async notices
+                train_and_evaluate(
+                    train_config,
+                    workdir,
+                    split_dir=splits["train"],
+                    bank_dir=bank if train_config.planner.use_priors else None,
+                    progress=not quiet,
+                )
+    return out
+
+
+def evaluation_plan(config: DemoConfig) -> list[tuple[str, str, tuple[conditions.Condition, ...]]]:
+    """(model label, split, conditions) of every evaluation the tables need: Table 1 on
+    test and navhard, Table 4 (sensor) and Table 3 (prior) on navhard, Table 5 on val."""
+    labels = [m.label for m in config.models]
+    plan = []
+    for label in (BASELINE.label, PRIOREYE.label):
+        plan.append((label, "test", (conditions.NOMINAL,)))
+    plan.append((BASELINE.label, "navhard", (conditions.NOMINAL, *SENSOR)))
+    plan.append((PRIOREYE.label, "navhard", (conditions.NOMINAL, *SENSOR, *PRIOR)))
+    if C_ONLY.label in labels:
+        plan.append((C_ONLY.label, "navhard", (conditions.NOMINAL, *PRIOR)))
+    for label in labels:
+        plan.append((label, "val", (conditions.NOMINAL,)))
+    return [p for p in plan if p[0] in labels]
+
+
+def _cache_name(label: str, seed: int, split: str, condition: str) -> str:
+    return "__".join(report_files.safe_name(str(p)) for p in (label, seed, split, condition))
+
+
+def evaluate_models(
+    config: DemoConfig,
+    splits: dict[str, pathlib.Path],
+    bank: pathlib.Path,
+    workdirs: dict[tuple[str, int], pathlib.Path],
+    cache: pathlib.Path,
+    *,
+    quiet: bool,
+) -> list[Evaluation]:
+    """Stage 4: every evaluation of `evaluation_plan` for every seed, plus the PDM-Closed
+    and human-log rows on test and navhard. Each record (and, for nominal runs, the plans
+    and per-token scores) is cached under `cache`; a rerun only computes what is missing."""
+    from eval import runner
+
+    cache.mkdir(parents=True, exist_ok=True)
+    opened: dict[str, runner.ScoredSplit] = {}
+
+    def scored(name: str) -> runner.ScoredSplit:
+        if name not in opened:
+            say(f"prepare split {name} (PDM-Closed reference and human log per token)")
+            opened[name] = runner.ScoredSplit.open(splits[name], name=name, progress=not quiet)
+        return opened[name]
+
+    def save(record: Evaluation, rows, plans: np.ndarray | None) -> None:
+        name = _cache_name(record.planner, record.seed, record.split, record.condition)
+        if plans is not None:
+            np.save(cache / f"{name}.plans.npy", np.asarray(plans, np.float32),
+                    allow_pickle=False)
+            scores = np.array([r.score if r.valid else np.nan for r in rows])
+            np.save(cache / f"{name}.scores.npy", scores, allow_pickle=False)
+        (cache / f"{name}.json").write_text(json.dumps(record.to_json(), indent=1))
+
+    def cached(label: str, seed: int, split: str, condition: str) -> Evaluation | None:
+        path = cache / f"{_cache_name(label, seed, split, condition)}.json"
+        return Evaluation.from_json(json.loads(path.read_text())) if path.is_file() else None
+
+    records: list[Evaluation] = []
+    for label, split_name, chosen in evaluation_plan(config):
+        for seed in config.seeds:
+            missing = [c for c in chosen if cached(label, seed, split_name, c.name) is None]
+            records += [
+                r for c in chosen if c not in missing
+                for r in [cached(label, seed, split_name, c.name)] if r is not None
+            ]
+            if not missing:
+                continue
+            split = scored(split_name)
+            planner = runner.load_planner(workdirs[(label, seed)])
+            retriever = planner.retriever(split.split, bank) if planner.use_priors else None
+            for condition in missing:
+                say(f"evaluate {label} seed {seed} on {split_name}, {condition.name}")
+                record, rows, plans = runner.evaluate(
+                    planner, split, label=label, condition=condition, seed=seed,
+                    batch_size=config.eval_batch_size, retriever=retriever, progress=not quiet,
+                )  # fmt: skip
+                save(record, rows, plans.poses if condition == conditions.NOMINAL else None)
+                records.append(record)
+    for split_name in ("test", "navhard"):
+        for which in (PDM_CLOSED, HUMAN_LOG):
+            record = cached(which, 0, split_name, conditions.NOMINAL.name)
+            if record is None:
+                say(f"evaluate {which} on {split_name}")
+                record, rows = runner.evaluate_reference(scored(split_name), which)
+                save(record, rows, runner.reference_plans(scored(split_name), which))
+            records.append(record)
+    return records
+
+
+def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[report.Table]:
+    """The paper's tables from the records: Table 1 on test and navhard, Table 3 and 4 on
+    navhard, Table 5 on val (the rows whose models this size trains)."""
+    tables = [
+        report.table1(records, split="test"),
+        report.table1(records, split="navhard"),
+    ]
+    if C_ONLY in config.models:
+        tables.append(report.table3(records, split="navhard", baseline=BASELINE.label,
+                                    context_only=C_ONLY.label, full=PRIOREYE.label))
+    tables.append(report.table4(records, split="navhard",
+                                planners={"Baseline": BASELINE.label, "Ours": PRIOREYE.label}))
+    rows = [(d, c, m.label) for d, c, m in config.ablation_rows]
+    tables.append(report.table5(records, split="val", baseline=BASELINE.label, groups=rows))
+    return tables
+
+
+def scene_figures(
+    config: DemoConfig, splits: dict[str, pathlib.Path], cache: pathlib.Path,
+    out: pathlib.Path, count: int = 2,
+) -> list[pathlib.Path]:
+    """BEV figures of the best and worst navhard stage-1 scenes of LTF + PriorEye (seed of
+    the first run), with the baseline's, PriorEye's and the human plans."""
+    from eval import plots, runner
+    from scenes.dataset import open_split
+
+    seed = config.seeds[0]
+    name = "navhard"
+    ours = cache / f"{_cache_name(PRIOREYE.label, seed, name, 'nominal')}"
+    base = cache / f"{_cache_name(BASELINE.label, seed, name, 'nominal')}"
+    if not (ours.with_suffix(".scores.npy").is_file() and base.with_suffix(".plans.npy").is_file()):
+        return []
+    split = open_split(splits[name])
+    stage = np.asarray(split.arrays["stage"])
+    is_prev = np.asarray(split.arrays["is_prev"], dtype=bool)
+    scores = np.load(ours.with_suffix(".scores.npy"), allow_pickle=False)
+    scores = np.where((stage == 1) & ~is_prev, scores, np.nan)
+    view = runner.ScoredSplit(split=split, name=name, scenes=(), prepared=(), two_stage=True,
+                              scored=np.flatnonzero(np.isfinite(scores)))
+    best, worst = runner.best_and_worst(view, scores, count)
+    our_plans = np.load(ours.with_suffix(".plans.npy"), allow_pickle=False)
+    base_plans = np.load(base.with_suffix(".plans.npy"), allow_pickle=False)
+    base_scores = np.load(base.with_suffix(".scores.npy"), allow_pickle=False)
+    roadmap = split.roadmap()
+    paths = []
+    for kind, indices in (("best", best), ("worst", worst)):
+        for rank, index in enumerate(indices):
+            token = split.token(index)
+            title = (f"{name} token {index} ({kind} {rank + 1}): EPDMS PriorEye "
+                     f"{100 * scores[index]:.1f}, baseline {100 * base_scores[index]:.1f}")
+            paths.append(plots.bev_figure(
+                roadmap, token,
+                {"LTF": base_plans[index], "LTF + PriorEye": our_plans[index],
+                 "human": token.future},
+                out / "plots" / f"bev_{name}_{kind}{rank + 1}.png", title=title,
+            ))  # fmt: skip
+    return paths
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m eval.demo",
+        description="Bank, splits, training, EPDMS evaluation and report of the whole "
+                    "experiment on the Berlin network (every stage cached; rerun to resume).",
+    )
+    p.add_argument("--size", default="demo", choices=SIZES, help="demo (default) or full")
+    p.add_argument("--data", default=None, help="bank and splits (default data/<size>)")
+    p.add_argument("--runs", default=None, help="checkpoints and report (default runs/<size>)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    config = get_config(args.size)
+    data_dir = pathlib.Path(args.data or f"data/{config.size}")
+    runs_dir = pathlib.Path(args.runs or f"runs/{config.size}")
+    start = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(name: str, begin: float) -> float:
+        now = time.perf_counter()
+        timings[name] = round(now - begin, 1)
+        say(f"{name}: {timings[name]:.0f} s")
+        return now
+
+    t = time.perf_counter()
+    bank = build_bank(config, data_dir, quiet=args.quiet)
+    t = lap("bank", t)
+    splits = build_splits(config, data_dir, quiet=args.quiet)
+    t = lap("splits", t)
+    workdirs = train_models(config, splits, bank, runs_dir, quiet=args.quiet)
+    t = lap("training", t)
+    records = evaluate_models(config, splits, bank, workdirs, runs_dir / "evaluations",
+                              quiet=args.quiet)
+    t = lap("evaluation", t)
+    tables = make_tables(config, records)
+    out = runs_dir / "report"
+    path = report_files.write_report(out, tables, records)
+    figures = scene_figures(config, splits, runs_dir / "evaluations", out)
+    lap("report", t)
+    timings["total"] = round(time.perf_counter() - start, 1)
+    (out / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
+    print()
+    print(path.read_text())
+    say(f"report: {out} ({len(tables)} tables, {len(figures)} scene figures)")
+    say(f"total wall time {timings['total'] / 60:.1f} min (stages: {timings})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
