@@ -394,7 +394,8 @@ def _encode_batch(encode: Encoder, render: Renderer, poses: np.ndarray,
 # ------------------------------------------------------------------------------ file helpers
 
 
-def _sha256(path: pathlib.Path) -> str:
+def sha256_file(path: pathlib.Path) -> str:
+    """Hex sha256 of a file, read in 4 MiB blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 22), b""):
@@ -408,7 +409,7 @@ def _write_manifest(folder: pathlib.Path, manifest: dict[str, Any], names) -> No
         path = folder / f"{name}.npy"
         array = np.load(path, mmap_mode="r", allow_pickle=False)
         files[name] = {"shape": list(array.shape), "dtype": str(array.dtype),
-                       "bytes": path.stat().st_size, "sha256": _sha256(path)}
+                       "bytes": path.stat().st_size, "sha256": sha256_file(path)}
         del array
     manifest["files"] = files
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -429,7 +430,7 @@ def _open_array(path: pathlib.Path, entry: Mapping[str, Any], verify: str) -> np
     if list(array.shape) != list(entry["shape"]) or str(array.dtype) != entry["dtype"]:
         raise ValueError(f"memory bank file {path} holds {array.dtype} {array.shape}, the "
                          f"manifest says {entry['dtype']} {tuple(entry['shape'])}")
-    if verify == "full" and _sha256(path) != entry["sha256"]:
+    if verify == "full" and sha256_file(path) != entry["sha256"]:
         raise ValueError(f"memory bank file {path} fails its sha256 checksum (changed after "
                          "it was written); rebuild the bank")
     return array

@@ -116,16 +116,21 @@ def _parser() -> argparse.ArgumentParser:
 def _build(args: argparse.Namespace) -> int:
     path = network_path(args.network)
     graph = LaneGraph.from_sumo(path)
+    encoder = make_encoder(args.encoder, dim=args.dim, seed=args.seed)
+    if args.encoder == "random-projection":
+        encoder_name = f"random-projection(dim={args.dim}, seed={args.seed})"
+    else:
+        # A plug-in may name itself (version, weights) through an attribute ``name``.
+        encoder_name = str(getattr(encoder, "name", args.encoder))
     bank = MemoryBank.build(
         graph,
-        make_encoder(args.encoder, dim=args.dim, seed=args.seed),
+        encoder,
         make_renderer(args.renderer, graph, path),
         spacing=args.spacing, batch_size=args.batch_size, dtype=args.dtype,
         imperfections=Imperfections(missing_rate=args.missing_rate,
                                     duplicate_rate=args.duplicate_rate,
                                     position_noise=args.position_noise, seed=args.seed),
-        encoder_name=args.encoder if args.encoder != "random-projection"
-        else f"random-projection(dim={args.dim}, seed={args.seed})",
+        encoder_name=encoder_name,
         renderer_name=args.renderer, network=args.network,
         map_name=BERLIN if args.network == BERLIN else path.name.split(".")[0],
         directory=args.out,
