@@ -26,6 +26,10 @@ class TrafficConfig:
     duration_s: simulated seconds (logged from t = step_s to duration_s).
     insert_rate_per_s: scheduled departures per second of simulated time (uniform spread).
     min_trip_m: random trips shorter than this (route length, m) are redrawn.
+    heading_window_m: yaw from the vehicle's own path over this distance (`path_heading`).
+    accel, decel: the cars' SUMO acceleration and braking (m/s^2).
+    turn_lateral_accel, turn_yaw_rate: junction lanes get a speed limit so that a car on
+      them stays below this lateral acceleration (m/s^2) and yaw rate (rad/s).
     seed: seeds both our trip sampling and SUMO's `--seed`.
     """
 
@@ -34,6 +38,14 @@ class TrafficConfig:
     insert_rate_per_s: float = 1.0
     min_trip_m: float = 150.0
     max_route_tries: int = 20
+    # Heading from the chord of the travelled path over this distance (m); 0 = SUMO's angle.
+    heading_window_m: float = 8.0
+    # The expert drives inside NAVSIM's comfort bounds (EPDMS.md HC table: lon accel
+    # (-4.05, 2.40) m/s^2, lat accel 4.89 m/s^2, yaw rate 0.95 rad/s), with a margin.
+    accel: float = 2.0
+    decel: float = 3.5
+    turn_lateral_accel: float = 3.0
+    turn_yaw_rate: float = 0.7
     seed: int = 0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
 
@@ -97,6 +109,45 @@ class TrafficLog:
         return i
 
 
+def path_heading(
+    front: np.ndarray, valid: np.ndarray, fallback: np.ndarray, window_m: float
+) -> np.ndarray:
+    """Yaw (rad) [S, V] from the direction of travel of each vehicle's front bumper.
+
+    SUMO turns a vehicle's angle at once where a lane's shape has a corner (OSM polylines
+    have many), a yaw rate no car has. The heading here is the chord of the vehicle's own
+    path from `window_m` / 2 behind to `window_m` / 2 ahead in travelled distance, so it
+    turns over a few metres, as steering does. front: [S, V, 2] (m), valid: [S, V];
+    fallback: [S, V] yaw used where the vehicle has not yet moved `window_m` / 4.
+    """
+    out = np.where(valid, fallback, np.nan)
+    if window_m <= 0:
+        return out
+    half = window_m / 2.0
+    for vehicle in range(front.shape[1]):
+        steps = np.flatnonzero(valid[:, vehicle])
+        if len(steps) < 2:
+            continue
+        path = front[steps, vehicle]
+        travelled = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+        )
+        # np.interp needs increasing sample points; stops repeat a distance, so nudge them.
+        key = travelled + 1e-9 * np.arange(len(travelled))
+        ahead = np.clip(travelled + half, 0.0, travelled[-1])
+        behind = np.clip(travelled - half, 0.0, travelled[-1])
+        chord = np.stack(
+            [
+                np.interp(ahead, key, path[:, i]) - np.interp(behind, key, path[:, i])
+                for i in (0, 1)
+            ],
+            axis=-1,
+        )
+        moved = np.linalg.norm(chord, axis=1) >= half / 2.0
+        out[steps[moved], vehicle] = np.arctan2(chord[moved, 1], chord[moved, 0])
+    return out
+
+
 def _start_sumo(network_path: str, config: TrafficConfig) -> None:
     import libsumo
 
@@ -124,6 +175,10 @@ def _start_sumo(network_path: str, config: TrafficConfig) -> None:
         "-1",
         "--collision.action",
         "none",
+        # SUMO changes lanes in one step by default: a 3.2 m sideways jump no driver makes.
+        # Spread each change over 3 s of lateral motion instead.
+        "--lanechange.duration",
+        "3",
     ]
     try:
         libsumo.start(args)
@@ -132,6 +187,37 @@ def _start_sumo(network_path: str, config: TrafficConfig) -> None:
             f"SUMO could not load {network_path!r} as a network ({error}); "
             "pass a SUMO .net.xml file"
         ) from None
+
+
+def turn_speed_limit(shape: np.ndarray, lateral_accel: float, yaw_rate: float) -> float:
+    """Highest speed (m/s) on a polyline [n, 2] (m) keeping v^2 / R <= lateral_accel and
+    v / R <= yaw_rate, R the tightest radius over 2 m of arc (inf for a straight line)."""
+    from memory_bank.lane_graph import resample_polyline
+
+    points = resample_polyline(np.asarray(shape, dtype=np.float64), 1.0)
+    if len(points) < 5:
+        return float("inf")
+    a, b, c = points[:-4], points[2:-2], points[4:]
+    # Circumradius of each triple: |ab| |bc| |ca| / (2 |cross|).
+    cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+    sides = np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - b, axis=1)
+    sides *= np.linalg.norm(c - a, axis=1)
+    with np.errstate(divide="ignore"):
+        radius = np.where(cross > 1e-9, sides / (2.0 * cross), np.inf).min()
+    return float(min(np.sqrt(lateral_accel * radius), yaw_rate * radius))
+
+
+def _limit_turn_speeds(config: TrafficConfig) -> None:
+    import libsumo
+
+    for lane in libsumo.lane.getIDList():
+        if not lane.startswith(":"):
+            continue
+        limit = turn_speed_limit(
+            np.array(libsumo.lane.getShape(lane)), config.turn_lateral_accel, config.turn_yaw_rate
+        )
+        if limit < libsumo.lane.getMaxSpeed(lane):
+            libsumo.lane.setMaxSpeed(lane, max(limit, 1.0))
 
 
 def _passenger_edges() -> list[str]:
@@ -215,6 +301,9 @@ def simulate(
         libsumo.vehicletype.setLength("car", config.vehicle.length)
         libsumo.vehicletype.setWidth("car", config.vehicle.width)
         libsumo.vehicletype.setMinGap("car", _MIN_GAP_M)
+        libsumo.vehicletype.setAccel("car", config.accel)
+        libsumo.vehicletype.setDecel("car", config.decel)
+        _limit_turn_speeds(config)
         edges = _passenger_edges()
         if len(edges) < 2:
             raise ValueError(f"network {network_path!r} has fewer than 2 edges open to cars")
@@ -282,7 +371,7 @@ def simulate(
                 for i in positions:
                     light_state[k, i] = ord(state[light_links[i][1]])
         valid = lane >= 0
-        yaw = yaw_from_sumo_angle(angle)
+        yaw = path_heading(front, valid, yaw_from_sumo_angle(angle), config.heading_window_m)
         pose[..., :2] = front_bumper_to_rear_axle(front, yaw, config.vehicle)
         pose[..., 2] = yaw
         routes = tuple(trip.edges for trip in trips)

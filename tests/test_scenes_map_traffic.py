@@ -18,7 +18,15 @@ from scenes.geometry import (
     yaw_from_sumo_angle,
 )
 from scenes.roadmap import RoadMap
-from scenes.tokens import FORWARD, LEFT, RIGHT, TokenConfig, make_token, token_window_valid
+from scenes.tokens import (
+    FORWARD,
+    LEFT,
+    RIGHT,
+    TokenConfig,
+    ego_state_series,
+    make_token,
+    token_window_valid,
+)
 from scenes.traffic import TrafficConfig, Trip, simulate
 
 # Grid junction names: letter = column (x = 200 m * index), digit = row (y = 200 m * index).
@@ -309,3 +317,46 @@ def test_perturbed_start_keeps_the_command(turns, roadmap):
             turns, roadmap, 1, base.time_s, TokenConfig(), perturbation=(0.0, heading, 0.0)
         )
         assert moved.command == base.command == LEFT
+
+
+def test_path_heading_by_hand():
+    from scenes.traffic import path_heading
+
+    # An L-shaped path: 20 m east, then 20 m north, 1 m per step.
+    east = np.stack([np.arange(0.0, 20.0), np.zeros(20)], axis=1)
+    north = np.stack([np.full(21, 20.0), np.arange(0.0, 21.0)], axis=1)
+    path = np.concatenate([east, north])[:, None, :]
+    valid = np.ones(path.shape[:2], dtype=bool)
+    yaw = path_heading(path, valid, np.full(valid.shape, 9.0), window_m=4.0)[:, 0]
+    np.testing.assert_allclose(yaw[:18], 0.0, atol=1e-12)  # >= 2 m before the corner
+    np.testing.assert_allclose(yaw[23:], np.pi / 2, atol=1e-12)  # >= 2 m after it
+    assert yaw[20] == pytest.approx(np.pi / 4)  # at the corner: the chord's direction
+    assert np.all(np.diff(yaw) >= -1e-12)  # turns monotonically, over 4 m instead of at once
+    # A car that has not moved keeps the fallback angle.
+    still = np.zeros((5, 1, 2))
+    np.testing.assert_array_equal(
+        path_heading(still, np.ones((5, 1), bool), np.ones((5, 1)), 4.0), 1.0
+    )
+
+
+def test_turn_speed_limit_on_a_circle():
+    from scenes.traffic import turn_speed_limit
+
+    angle = np.linspace(0.0, np.pi / 2, 40)
+    for radius in (4.0, 10.0, 40.0):
+        arc = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        expected = min(np.sqrt(3.0 * radius), 0.7 * radius)
+        assert turn_speed_limit(arc, 3.0, 0.7) == pytest.approx(expected, rel=0.02)
+    assert turn_speed_limit(np.array([[0.0, 0.0], [50.0, 0.0]]), 3.0, 0.7) == float("inf")
+
+
+def test_the_expert_turns_within_comfort_bounds(turns, roadmap):
+    # EPDMS HC bounds: yaw rate 0.95 rad/s, lateral acceleration 4.89 m/s^2.
+    for vehicle in range(3):
+        states = ego_state_series(turns, vehicle)[turns.valid[:, vehicle]]
+        assert np.abs(states[:, 7]).max() < 0.95
+        assert np.abs(states[:, 6]).max() < 4.89
+    # The turning cars did turn: their heading changed by about 90 degrees.
+    for vehicle, sign in ((1, 1.0), (2, -1.0)):
+        yaw = turns.pose[turns.valid[:, vehicle], vehicle, 2]
+        assert sign * wrap_angle(yaw[-1] - yaw[0]) == pytest.approx(np.pi / 2, abs=0.1)
