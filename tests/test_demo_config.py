@@ -1,0 +1,68 @@
+"""The demo's sizes and its plan: every table it prints gets the evaluations it needs."""
+
+import pytest
+
+from eval import conditions, demo, report
+from eval.demo_config import ABLATION_ROWS, SIZES, get_config
+from eval.report import Evaluation, StageSummary
+
+
+def test_sizes_name_existing_configs_and_full_has_three_seeds():
+    for size in SIZES:
+        config = get_config(size)
+        for model in config.models:
+            assert demo.train_config_path(model.config).is_file(), model.config
+        assert {s.name for s in config.splits} == {"train", "val", "test", "navhard"}
+        assert config.split("navhard").two_stage and not config.split("test").two_stage
+    full = get_config("full")
+    assert len(full.seeds) >= 3
+    # Every Table 5 configuration is trained in the full setting.
+    assert {m for _, _, m in ABLATION_ROWS} <= set(full.models)
+    with pytest.raises(ValueError, match="unknown demo size"):
+        get_config("huge")
+    with pytest.raises(ValueError, match="no split"):
+        get_config("demo").split("nope")
+
+
+def _record(label, split, condition, seed, value):
+    stage = StageSummary("S1", 10, {m: value for m in report.METRIC_NAMES}, value)
+    stages = (stage, StageSummary("S2", 20, dict(stage.metrics), value)) if split == "navhard" \
+        else (stage,)
+    with_priors = label != "LTF"
+    return Evaluation(
+        planner=label, split=split, condition=condition, seed=seed, epdms=value,
+        stages=stages,
+        attention_persistent=0.3 if with_priors else None,
+        attention_context=0.7 if with_priors else None,
+    )
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_plan_feeds_every_table(size):
+    config = get_config(size)
+    records = []
+    for label, split, chosen in demo.evaluation_plan(config):
+        for seed in config.seeds:
+            for k, condition in enumerate(chosen):
+                records.append(_record(label, split, condition.name, seed, 0.5 + 0.01 * k))
+    for split in ("test", "navhard"):
+        for which in (report.PDM_CLOSED, report.HUMAN_LOG):
+            records.append(_record(which, split, "nominal", 0, 0.9))
+    tables = {t.name: t for t in demo.make_tables(config, records)}
+    assert set(tables) == {"table1_test", "table1_navhard", "table3_navhard", "table4_navhard",
+                           "table5_val"}
+    # Table 4: every sensor column has a number for both rows.
+    for row in tables["table4_navhard"].rows:
+        cells = row[1:1 + 1 + len(conditions.SENSOR_CORRUPTIONS)]
+        assert all(isinstance(c, report.Stat) and c.n == len(config.seeds) for c in cells)
+    # Table 3: C only and P + C under every prior corruption, attention of the full model.
+    for row in tables["table3_navhard"].rows:
+        assert row[1].n == len(config.seeds) and row[4].n > 0 and row[5].n > 0
+    # Table 5: one number per configured row, the baseline in the caption.
+    assert all(row[2].n == len(config.seeds) for row in tables["table5_val"].rows)
+    assert len(tables["table5_val"].rows) == len(config.ablation_rows)
+    assert "--" not in tables["table5_val"].title
+    # Table 1 on navhard: stage 1 and stage 2 rows for the planners and the references.
+    labels = [row[0] for row in tables["table1_navhard"].rows if row[0]]
+    assert labels[-2:] == [report.PDM_CLOSED, report.HUMAN_LOG]
+    assert "LTF" in labels and "LTF + PriorEye" in labels
