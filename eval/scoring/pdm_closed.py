@@ -158,46 +158,89 @@ def _leading_obstacles(
     return station, speed, on_path
 
 
-def idm_stations(
+@dataclass(frozen=True, eq=False)
+class IdmProblem:
+    """One token's IDM roll-out inputs along its lateral paths.
+
+    Attributes:
+        station0: ego's station on the path [m]; speed0: its speed [m/s].
+        target: (15,) IDM target speeds [m/s].
+        obstacle_station: (S', A') rear-edge station of each obstacle per 0.2 s sample.
+        obstacle_speed: (S', A') along-path obstacle speed [m/s].
+        on_path: (S', 15, A') bool, obstacle on proposal p's lateral path.
+    """
+
+    station0: float
+    speed0: float
+    target: np.ndarray
+    obstacle_station: np.ndarray
+    obstacle_speed: np.ndarray
+    on_path: np.ndarray
+
+
+def idm_problem(
     path: Path,
     start_state: np.ndarray,
     tracks: Tracks,
     red_polygons: list,
     speed_limit: float,
     config: ScoringConfig,
-) -> np.ndarray:
-    """Roll out the 15 IDM policies along the lateral paths: stations (15, S) [m]."""
+) -> IdmProblem:
+    """Obstacles and targets of the 15 IDM policies (3 lateral paths x 5 target speeds)."""
     offsets = np.asarray(config.pdm_lateral_offsets)
     fractions = np.asarray(config.pdm_speed_fractions)
-    steps = int(round(config.pdm_horizon / config.dt)) + 1
     path_index = np.repeat(np.arange(len(offsets)), len(fractions))
-    target = np.tile(fractions, len(offsets)) * speed_limit
     sampled = _subset(tracks, np.ones(len(tracks.ids), dtype=bool), OBSERVATION_STRIDE)
     obstacle_station, obstacle_speed, on_path = _leading_obstacles(
         path, sampled, red_polygons, offsets, config
     )
     relevant = on_path.any(axis=(0, 1))  # obstacles that are ever on a lateral path
-    obstacle_station, obstacle_speed = obstacle_station[:, relevant], obstacle_speed[:, relevant]
-    on_path = on_path[:, :, relevant]
-    s0 = path.project(start_state[None, :2])[0][0]
-    station = np.full(len(target), s0)
-    speed = np.full(len(target), max(float(start_state[State.VX]), 0.0))
-    out = np.zeros((len(target), steps))
+    return IdmProblem(
+        station0=float(path.project(start_state[None, :2])[0][0]),
+        speed0=max(float(start_state[State.VX]), 0.0),
+        target=np.tile(fractions, len(offsets)) * speed_limit,
+        obstacle_station=obstacle_station[:, relevant],
+        obstacle_speed=obstacle_speed[:, relevant],
+        on_path=on_path[:, :, relevant][path_index].transpose(1, 0, 2),
+    )
+
+
+def idm_rollout(problems: list[IdmProblem], config: ScoringConfig) -> list[np.ndarray]:
+    """Roll out the IDM policies of several tokens in one loop: stations (15, S) [m] each."""
+    steps = int(round(config.pdm_horizon / config.dt)) + 1
+    sizes = [len(p.target) for p in problems]
+    rows = sum(sizes)
+    samples = max(p.obstacle_station.shape[0] for p in problems)
+    width = max(1, max(p.obstacle_station.shape[1] for p in problems))
+    obstacle_station = np.full((samples, rows, width), np.inf)
+    obstacle_speed = np.zeros((samples, rows, width))
+    on_path = np.zeros((samples, rows, width), dtype=bool)
+    station = np.zeros(rows)
+    speed = np.zeros(rows)
+    target = np.zeros(rows)
+    row = 0
+    for problem, size in zip(problems, sizes, strict=True):
+        count = problem.obstacle_station.shape[1]
+        block = slice(row, row + size)
+        obstacle_station[:, block, :count] = problem.obstacle_station[:, None, :]
+        obstacle_speed[:, block, :count] = problem.obstacle_speed[:, None, :]
+        on_path[:, block, :count] = problem.on_path
+        station[block], speed[block] = problem.station0, problem.speed0
+        target[block] = problem.target
+        row += size
+    target = np.maximum(target, 1e-6)
+    out = np.zeros((rows, steps))
     out[:, 0] = station
     sqrt_ab = 2.0 * np.sqrt(config.idm_accel_max * config.idm_decel_max)
     front = config.vehicle.front_length
+    index = np.arange(rows)
     for step in range(1, steps):
-        time = (step - 1) // OBSERVATION_STRIDE
-        gap = obstacle_station[time][None, :] - station[:, None] - front  # (15, A')
-        ahead = on_path[path_index, time] & (obstacle_station[time][None, :] > station[:, None])
-        gap = np.where(ahead, gap, np.inf)
-        if gap.shape[1]:
-            nearest = np.argmin(gap, axis=1)
-            lead_gap = gap[np.arange(len(target)), nearest]
-            lead_speed = obstacle_speed[time][nearest]
-        else:
-            lead_gap = np.full(len(target), np.inf)
-            lead_speed = np.zeros(len(target))
+        time = min((step - 1) // OBSERVATION_STRIDE, samples - 1)
+        ahead = on_path[time] & (obstacle_station[time] > station[:, None])
+        gap = np.where(ahead, obstacle_station[time] - station[:, None] - front, np.inf)
+        nearest = np.argmin(gap, axis=1)
+        lead_gap = gap[index, nearest]
+        lead_speed = obstacle_speed[time][index, nearest]
         s_star = (
             config.idm_min_gap
             + speed * config.idm_headway
@@ -207,13 +250,27 @@ def idm_stations(
             np.isfinite(lead_gap), (s_star / np.maximum(lead_gap, config.idm_min_gap)) ** 2, 0.0
         )
         accel = config.idm_accel_max * (
-            1.0 - (speed / np.maximum(target, 1e-6)) ** config.idm_exponent - interaction
+            1.0 - (speed / target) ** config.idm_exponent - interaction
         )
         accel = np.clip(accel, -config.idm_decel_max, config.idm_accel_max)
         station = station + speed * config.dt
         speed = np.maximum(speed + accel * config.dt, 0.0)
         out[:, step] = station
-    return out
+    bounds = np.cumsum([0, *sizes])
+    return [out[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def idm_stations(
+    path: Path,
+    start_state: np.ndarray,
+    tracks: Tracks,
+    red_polygons: list,
+    speed_limit: float,
+    config: ScoringConfig,
+) -> np.ndarray:
+    """Roll out the 15 IDM policies along the lateral paths: stations (15, S) [m]."""
+    problem = idm_problem(path, start_state, tracks, red_polygons, speed_limit, config)
+    return idm_rollout([problem], config)[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -231,7 +288,18 @@ class PdmProposals:
     red: np.ndarray
 
 
-def pdm_closed_proposals(
+@dataclass(frozen=True, eq=False)
+class ProposalSetup:
+    """Everything PDM-Closed needs before its IDM roll-out (see ``proposal_setup``)."""
+
+    start_state: np.ndarray
+    path: Path
+    forecast: Tracks
+    keep_light: np.ndarray
+    problem: IdmProblem
+
+
+def proposal_setup(
     start_state: np.ndarray,
     route_centerline: np.ndarray,
     speed_limit: float,
@@ -239,17 +307,9 @@ def pdm_closed_proposals(
     tracks: Tracks,
     red_now: np.ndarray,
     config: ScoringConfig,
-) -> PdmProposals:
-    """Build the 15 proposals from the current state.
-
-    Args:
-        start_state: (11,) current ego state.
-        route_centerline: (M, 2) world polyline.
-        speed_limit: [m/s]; NaN or <= 0 -> ``pdm_fallback_speed_limit``.
-        context: prepared map.
-        tracks: objects on the scoring grid (only their state at t = 0 is used).
-        red_now: (P,) bool, red lights at t = 0 (held over the horizon).
-    """
+) -> ProposalSetup:
+    """Forecast, red lights, path and IDM problem of one token (arguments as in
+    ``pdm_closed_proposals``)."""
     if not np.isfinite(speed_limit) or speed_limit <= 0:
         speed_limit = config.pdm_fallback_speed_limit
     steps = int(round(config.pdm_horizon / config.dt)) + 1
@@ -275,12 +335,44 @@ def pdm_closed_proposals(
         shapely.LineString(route_centerline), shapely.Point(start_state[:2])))
     reach = (max(float(start_state[State.VX]), speed_limit) + 2.0) * config.pdm_horizon + 50.0
     path = make_path(route_centerline, config.pdm_path_resolution, current - 10.0, current + reach)
-    stations = idm_stations(path, start_state, forecast, red_polygons, speed_limit, config)
+    problem = idm_problem(path, start_state, forecast, red_polygons, speed_limit, config)
+    return ProposalSetup(start_state, path, forecast, keep_light, problem)
+
+
+def proposals_from(
+    setup: ProposalSetup, stations: np.ndarray, config: ScoringConfig
+) -> PdmProposals:
+    """Poses of the 15 proposals from their IDM stations (15, S)."""
     offsets = np.repeat(np.asarray(config.pdm_lateral_offsets), len(config.pdm_speed_fractions))
-    poses = path.interpolate(stations, offsets[:, None])
-    poses[:, 0] = start_state[[State.X, State.Y, State.HEADING]]
-    red_steps = np.repeat(keep_light[:, None], steps, axis=1)
-    return PdmProposals(poses=poses, forecast=forecast, red=red_steps)
+    poses = setup.path.interpolate(stations, offsets[:, None])
+    poses[:, 0] = setup.start_state[[State.X, State.Y, State.HEADING]]
+    red_steps = np.repeat(setup.keep_light[:, None], stations.shape[1], axis=1)
+    return PdmProposals(poses=poses, forecast=setup.forecast, red=red_steps)
+
+
+def pdm_closed_proposals(
+    start_state: np.ndarray,
+    route_centerline: np.ndarray,
+    speed_limit: float,
+    context: MapContext,
+    tracks: Tracks,
+    red_now: np.ndarray,
+    config: ScoringConfig,
+) -> PdmProposals:
+    """Build the 15 proposals from the current state.
+
+    Args:
+        start_state: (11,) current ego state.
+        route_centerline: (M, 2) world polyline.
+        speed_limit: [m/s]; NaN or <= 0 -> ``pdm_fallback_speed_limit``.
+        context: prepared map.
+        tracks: objects on the scoring grid (only their state at t = 0 is used).
+        red_now: (P,) bool, red lights at t = 0 (held over the horizon).
+    """
+    setup = proposal_setup(
+        start_state, route_centerline, speed_limit, context, tracks, red_now, config
+    )
+    return proposals_from(setup, idm_rollout([setup.problem], config)[0], config)
 
 
 def select_proposal(

@@ -29,8 +29,12 @@ from eval.scoring.metrics import (
 from eval.scoring.pdm_closed import (
     PdmClosedResult,
     PdmProposals,
+    ProposalSetup,
+    idm_rollout,
     pdm_closed,
     pdm_closed_proposals,
+    proposal_setup,
+    proposals_from,
     select_proposal,
     trajectory_to_plan,
 )
@@ -244,6 +248,7 @@ def _score_chunk(
     """Score tokens with one batched simulation of every plan that needs one."""
     results: list[TokenScore | None] = [None] * len(scenes)
     setups: dict[int, _Setup] = {}
+    proposal_setups: dict[int, ProposalSetup] = {}
     proposals: dict[int, PdmProposals] = {}
     agents: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
     for index, scene in enumerate(scenes):
@@ -257,7 +262,7 @@ def _score_chunk(
             if ready is None:
                 setup = _setup(scene, config, None)
                 clock = _tick(timings, "prepare", clock)
-                proposals[index] = pdm_closed_proposals(
+                proposal_setups[index] = proposal_setup(
                     setup.start,
                     np.asarray(scene.route.centerline, dtype=np.float64),
                     float(scene.route.speed_limit),
@@ -277,8 +282,15 @@ def _score_chunk(
         except TOKEN_ERRORS as error:
             results[index] = _invalid(scene, error)
 
-    # One simulation loop for all of them: 5 s proposals in one group, 4 s plans in another.
+    # PDM-Closed's IDM roll-outs of all tokens in one loop.
     clock = process_time()
+    if proposal_setups:
+        stations = idm_rollout([setup.problem for setup in proposal_setups.values()], config)
+        for index, rollout in zip(proposal_setups, stations, strict=True):
+            proposals[index] = proposals_from(proposal_setups[index], rollout, config)
+    clock = _tick(timings, "reference_proposals", clock)
+
+    # One simulation loop for all of them: 5 s proposals in one group, 4 s plans in another.
     long_rows, long_starts, short_rows, short_starts = [], [], [], []
     slots: dict[int, dict[str, object]] = {}
     long_count = 0
