@@ -202,7 +202,7 @@ def turn_speed_limit(shape: np.ndarray, lateral_accel: float, yaw_rate: float) -
     cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
     sides = np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - b, axis=1)
     sides *= np.linalg.norm(c - a, axis=1)
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         radius = np.where(cross > 1e-9, sides / (2.0 * cross), np.inf).min()
     return float(min(np.sqrt(lateral_accel * radius), yaw_rate * radius))
 
