@@ -90,7 +90,7 @@ def history_states(ego: EgoHistory, config: ScoringConfig) -> np.ndarray | None:
     return initial_state(ego, times)
 
 
-def _metrics(rows, index: int, ep: float, ec: float = math.nan) -> Metrics:
+def _metrics(rows: RowMetrics, index: int, ep: float, ec: float = math.nan) -> Metrics:
     return Metrics(
         nc=float(rows.nc[index]),
         dac=float(rows.dac[index]),
