@@ -360,3 +360,15 @@ def test_the_expert_turns_within_comfort_bounds(turns, roadmap):
     for vehicle, sign in ((1, 1.0), (2, -1.0)):
         yaw = turns.pose[turns.valid[:, vehicle], vehicle, 2]
         assert sign * wrap_angle(yaw[-1] - yaw[0]) == pytest.approx(np.pi / 2, abs=0.1)
+
+
+def test_future_of_a_straight_drive_runs_along_plus_x(turns, roadmap):
+    config = TokenConfig()
+    token = make_token(turns, roadmap, 0, 5.0, config)  # straight car, still on A1B1
+    assert token.ego_pose[1] == pytest.approx(LENGTH - 1.6) and token.ego_pose[2] == 0.0
+    np.testing.assert_allclose(token.future[:, 1:], 0.0, atol=1e-4)  # no lateral, no yaw
+    assert np.all(np.diff(np.concatenate([[0.0], token.future[:, 0]])) > 0.5)  # ahead, in order
+    k = turns.step_index(5.0)
+    np.testing.assert_allclose(
+        token.future[:, 0], turns.pose[k + 5 : k + 41 : 5, 0, 0] - turns.pose[k, 0, 0], atol=1e-4
+    )
