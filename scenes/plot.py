@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import shapely
 
-from scenes.geometry import box_corners, rear_axle_to_center, to_frame
+from scenes.geometry import PACIFICA, box_corners, rear_axle_to_center, to_frame
 from scenes.roadmap import RoadMap
 from scenes.tokens import Token
 
@@ -21,15 +21,19 @@ def _plot_xy(local: np.ndarray) -> np.ndarray:
     return np.stack([-local[..., 1], local[..., 0]], axis=-1)
 
 
-def _polygons(ax, geometries, pose, **style) -> None:
+def _patch(ax, corners: np.ndarray, pose: np.ndarray, **style) -> None:
+    """Add one map-frame polygon [k, 2] to the axes, in the ego frame of `pose`."""
     from matplotlib.patches import Polygon as Patch
 
+    ax.add_patch(Patch(_plot_xy(to_frame(corners, pose)), closed=True, **style))
+
+
+def _polygons(ax, geometries, pose, **style) -> None:
     for geometry in geometries:
         for part in getattr(geometry, "geoms", [geometry]):
             if part.is_empty or part.geom_type != "Polygon":
                 continue
-            xy = _plot_xy(to_frame(np.asarray(part.exterior.coords), pose))
-            ax.add_patch(Patch(xy, closed=True, **style))
+            _patch(ax, np.asarray(part.exterior.coords), pose, **style)
 
 
 def bev(
@@ -122,37 +126,11 @@ def bev(
 
     valid = token.agent_valid[now]
     boxes = token.agent_boxes[now][valid].astype(np.float64)
-    if len(boxes):
-        corners = box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4])
-        from matplotlib.patches import Polygon as Patch
-
-        for corner in corners:
-            ax.add_patch(
-                Patch(
-                    _plot_xy(to_frame(corner, pose)),
-                    closed=True,
-                    facecolor="#3f6fd8",
-                    edgecolor="#1d3a80",
-                    linewidth=0.6,
-                    zorder=6,
-                )
-            )
-    params_centre = rear_axle_to_center(pose[:2], pose[2])
-    from scenes.geometry import PACIFICA
-
-    ego = box_corners(params_centre, pose[2], PACIFICA.length, PACIFICA.width)
-    from matplotlib.patches import Polygon as Patch
-
-    ax.add_patch(
-        Patch(
-            _plot_xy(to_frame(ego, pose)),
-            closed=True,
-            facecolor="#2ca25f",
-            edgecolor="#105a30",
-            linewidth=0.8,
-            zorder=7,
-        )
-    )
+    for corner in box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]):
+        _patch(ax, corner, pose, facecolor="#3f6fd8", edgecolor="#1d3a80", linewidth=0.6, zorder=6)
+    centre = rear_axle_to_center(pose[:2], pose[2])
+    ego = box_corners(centre, pose[2], PACIFICA.length, PACIFICA.width)
+    _patch(ax, ego, pose, facecolor="#2ca25f", edgecolor="#105a30", linewidth=0.8, zorder=7)
     human = np.concatenate([np.zeros((1, 3)), np.asarray(token.future, dtype=np.float64)])
     ax.plot(
         *_plot_xy(human[:, :2]).T, "--", color="#105a30", linewidth=1.2, label="human log", zorder=8
