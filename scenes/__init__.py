@@ -1,7 +1,7 @@
 """Driving scenes on real road networks: SUMO road maps, libsumo traffic, NAVSIM-shaped
 tokens, onboard and street-level renderers, sensor corruptions and splits on disk."""
 
-from scenes.dataset import Split, SplitConfig, generate_split, open_split
+from scenes.dataset import Split, SplitConfig, TwoStageEntry, generate_split, open_split
 from scenes.geometry import PACIFICA, VehicleParams
 from scenes.observation import ObservationConfig
 from scenes.roadmap import LightLink, RoadMap
@@ -19,6 +19,7 @@ __all__ = [
     "TokenConfig",
     "TrafficConfig",
     "TrafficLog",
+    "TwoStageEntry",
     "Trip",
     "VehicleParams",
     "generate_split",

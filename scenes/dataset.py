@@ -509,6 +509,18 @@ def _assemble(out, chunks, count, config, network_path, network_name, roadmap, l
 # --------------------------------------------------------------------------------- read
 
 
+@dataclasses.dataclass(frozen=True)
+class TwoStageEntry:
+    """Token indices of one two-stage entry (EPDMS.md section 4): the original token, its
+    predecessor 0.5 s earlier, its stage-2 tokens (t = 4 s, perturbed) and, in the same
+    order, each stage-2 token's predecessor (t = 3.5 s, same perturbation)."""
+
+    original: int
+    previous: int
+    stage2: tuple[int, ...]
+    stage2_previous: tuple[int, ...]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Split:
     """A split opened from disk. `arrays` maps a name (file stem) to a read-only memmap."""
@@ -566,6 +578,25 @@ class Split:
             ego_id=int(a["ego_id"][index]),
         )
 
+    def entries(self) -> list[TwoStageEntry]:
+        """The two-stage entries, in token order; ValueError for a one-stage split."""
+        if not self.manifest.get("two_stage"):
+            raise ValueError(f"{self.directory} is a one-stage split; it has no two-stage entries")
+        stage, group = self.arrays["stage"], self.arrays["group"]
+        is_prev, prev = self.arrays["is_prev"], self.arrays["prev_index"]
+        out = []
+        for original in np.flatnonzero((stage == 1) & ~is_prev):
+            members = np.flatnonzero((group == original) & ~is_prev)
+            out.append(
+                TwoStageEntry(
+                    original=int(original),
+                    previous=int(prev[original]),
+                    stage2=tuple(int(m) for m in members),
+                    stage2_previous=tuple(int(prev[m]) for m in members),
+                )
+            )
+        return out
+
     @functools.lru_cache(maxsize=1)  # noqa: B019 - one road map per open split is the point
     def roadmap(self) -> RoadMap:
         """The split's road map (from its copy of the network), checked against the manifest."""
@@ -621,6 +652,7 @@ def open_split(directory: str | os.PathLike, *, verify: str = "size") -> Split:
 __all__ = [
     "FORMAT_VERSION",
     "Split",
+    "TwoStageEntry",
     "SplitConfig",
     "generate_split",
     "open_split",

@@ -98,6 +98,8 @@ def test_layout_shapes_and_manifest(one_stage):
     np.testing.assert_allclose(a["time_s"][linked] - a["time_s"][prev[linked]], 0.5)
     np.testing.assert_array_equal(a["ego_id"][linked], a["ego_id"][prev[linked]])
     assert not a["is_prev"].any() and (a["stage"] == 1).all() and (a["group"] == -1).all()
+    with pytest.raises(ValueError, match="one-stage"):
+        split.entries()
 
 
 def test_tokens_equal_a_fresh_cut_from_the_log(one_stage, network):
@@ -160,6 +162,12 @@ def test_two_stage_groups(two_stage):
     assert split.manifest["counts"]["groups"] == 3 and split.manifest["counts"]["scored"] == 3
     assert a["agent_boxes"].shape[1] == 20  # -1.5 .. 8 s at 2 Hz
     entries = np.flatnonzero((a["stage"] == 1) & ~a["is_prev"])
+    listed = split.entries()
+    assert [e.original for e in listed] == entries.tolist()
+    for e in listed:
+        assert a["prev_index"][e.original] == e.previous and a["is_prev"][e.previous]
+        assert len(e.stage2) == 2 and all(a["group"][k] == e.original for k in e.stage2)
+        assert [a["prev_index"][k] for k in e.stage2] == list(e.stage2_previous)
     for entry in entries:
         token = split.token(int(entry))
         prev = split.token(token.prev_index)
