@@ -321,12 +321,15 @@ def generate_split(
     manifest_path = out / MANIFEST
     if manifest_path.exists():
         existing = json.loads(manifest_path.read_text())
-        if existing.get("config_digest") == config.digest() and not overwrite:
+        same_network = existing.get("files", {}).get(NETWORK_FILE, {}).get("sha256") == _sha256(
+            path
+        )
+        if existing.get("config_digest") == config.digest() and same_network and not overwrite:
             return out
         if not overwrite:
             raise ValueError(
-                f"{out} already holds split {existing.get('split')!r} made with another config; "
-                "pass overwrite=True (--overwrite) or choose another --out"
+                f"{out} already holds split {existing.get('split')!r} made with another config "
+                "or network; pass overwrite=True (--overwrite) or choose another --out"
             )
     roadmap = RoadMap.from_sumo(path)
     log = simulate(path, config.traffic_config, progress=progress)

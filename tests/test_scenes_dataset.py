@@ -253,7 +253,14 @@ def test_bad_inputs_leave_nothing_complete(network, one_stage, tmp_path):
         assert not (tmp_path / name / "manifest.json").exists()
     with pytest.raises(ValueError, match="tokens >= 1"):
         SplitConfig(tokens=0)
-    # An existing split made with another config is not silently replaced.
+    # Asking again for the same split returns it untouched; another config or network is
+    # not silently replaced.
+    before = _files(one_stage)
+    assert generate_split(network, ONE_STAGE, one_stage, progress=False) == one_stage
+    assert _files(one_stage) == before
+    other_net = netgenerate(tmp_path / "net2", "grid", seed=0, grid_number=3, grid_length=160.0)
+    with pytest.raises(ValueError, match="another config"):
+        generate_split(other_net, ONE_STAGE, one_stage, progress=False)
     with pytest.raises(ValueError, match="another config"):
         generate_split(
             network, SplitConfig(**{**ONE_STAGE.__dict__, "seed": 99}), one_stage, progress=False
