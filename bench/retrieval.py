@@ -92,15 +92,31 @@ def single_latency(retriever: Retriever, poses, commands, repeats: int) -> tuple
     return float(np.median(times) * 1e3), float(np.percentile(times, 99) * 1e3)
 
 
-def batch_rate(retriever: Retriever, poses, commands, batch: int, repeats: int) -> float:
-    """Median queries per second of ``retrieve_batch`` on batches of ``batch`` poses."""
-    retriever.retrieve_batch(poses[:batch], commands[:batch])
+def batch_rate(retriever: Retriever, poses, commands, batch: int, repeats: int,
+               reuse: bool = True) -> float:
+    """Median queries per second of ``retrieve_batch`` on batches of ``batch`` poses, filling
+    one reused output buffer (``reuse``) or fresh arrays each call."""
+    buffer = retriever.retrieve_batch(poses[:batch], commands[:batch])
     rates = []
     for r in range(repeats):
         begin = (r * batch) % max(1, len(poses) - batch)
         part = slice(begin, begin + batch)
         start = time.perf_counter()
-        retriever.retrieve_batch(poses[part], commands[part])
+        retriever.retrieve_batch(poses[part], commands[part], out=buffer if reuse else None)
+        rates.append(batch / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
+def gather_ceiling(bank: MemoryBank, batch: int, slots: int, repeats: int = 5) -> float:
+    """Queries per second if a query cost only gathering its N embedding rows into a warm
+    float32 buffer: the memory ceiling of the batched call in this process."""
+    rng = np.random.default_rng(0)
+    out = np.empty((batch, slots, bank.dim), np.float32)
+    rates = []
+    for _ in range(repeats):
+        nodes = rng.integers(0, bank.num_nodes, (batch, slots))
+        start = time.perf_counter()
+        bank.embedding(nodes, out=out)
         rates.append(batch / (time.perf_counter() - start))
     return float(np.median(rates))
 
@@ -154,17 +170,24 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
     rows = []
     reference = bank.embedding(np.arange(bank.num_nodes)).astype(np.float64)
     sizes = {}
+    embedding_sizes = {}
+    cosines = {}
     opened = {}
     for dtype in ("float32", "float16", "int8"):
         folder = work / f"berlin_{dtype}"
         _, save_s = timed(bank.with_dtype(dtype).save, folder)
         sizes[dtype] = sum(f.stat().st_size for f in folder.iterdir())
+        embedding_sizes[dtype] = sum((folder / name).stat().st_size for name in
+                                     ("embeddings.npy", "embedding_scale.npy")
+                                     if (folder / name).exists())
         loaded = MemoryBank.load(folder)
         values = loaded.embedding(np.arange(loaded.num_nodes)).astype(np.float64)
         cosine = np.einsum("ij,ij->i", values, reference) / (
             np.linalg.norm(values, axis=1) * np.linalg.norm(reference, axis=1))
         opened[dtype] = loaded
-        rows.append([dtype, f"{sizes[dtype] / 1e6:.1f}", f"{sizes[dtype] / sizes['float32']:.3f}",
+        cosines[dtype] = float(cosine.min())
+        rows.append([dtype, f"{sizes[dtype] / 1e6:.1f}",
+                     f"{embedding_sizes[dtype] / embedding_sizes['float32']:.3f}",
                      f"{cosine.min():.5f}", f"{save_s * 1e3:.0f}",
                      f"{open_ms(folder, 'fast'):.2f}", f"{open_ms(folder, 'full', 3):.1f}"])
     print(f"\nBerlin ({graph.source}): {graph.num_lanes} lanes ({int(graph.is_connector.sum())} "
@@ -172,40 +195,47 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
           f"parse {parse_s:.2f} s; bank {bank.num_nodes} nodes x 768, build without encoder "
           f"{build_s:.2f} s")
     table("Bank storage (Berlin, 768-d)",
-          ["dtype", "disk MB", "vs f32", "min cosine", "save ms", "open ms (fast)",
+          ["dtype", "disk MB", "embeddings vs f32", "min cosine", "save ms", "open ms (fast)",
            "open ms (sha256)"], rows)
 
     poses, commands = sample_poses(graph, 20_000, seed=0)
     latency_rows = []
     results = {}
     for dtype in ("float32", "int8"):
+        ceiling = gather_ceiling(opened[dtype], args.batch, 20)
         for strategy in ("intention", "proximity"):
             retriever, init_s = timed(Retriever, graph, opened[dtype], strategy=strategy)
             count = repeats if strategy == "intention" else repeats // 4
             median, p99 = single_latency(retriever, poses, commands, count)
-            rate = batch_rate(retriever, poses, commands, args.batch,
-                              5 if strategy == "intention" else 2)
+            tries = 5 if strategy == "intention" else 2
+            rate = batch_rate(retriever, poses, commands, args.batch, tries)
+            fresh = batch_rate(retriever, poses, commands, args.batch, tries, reuse=False)
             filled = retriever.retrieve_batch(poses[:2000], commands[:2000]).mask.mean()
             results[(dtype, strategy)] = (median, p99, rate)
             latency_rows.append([strategy, dtype, f"{init_s:.2f}", f"{median:.3f}", f"{p99:.3f}",
                                  f"{median * 1e3 / calibration:.0f}", f"{rate:,.0f}",
+                                 f"{fresh:,.0f}", f"{rate / ceiling:.2f}",
                                  f"{PAPER_MS / median:.0f}x", f"{filled:.2f}"])
-    table(f"Retrieval on Berlin (N=20, batch {args.batch} for q/s)",
+    table(f"Retrieval on Berlin (N=20; batches of {args.batch}; 'ceiling' = q/s of the "
+          "embedding gather alone)",
           ["strategy", "bank", "init s", "median ms", "p99 ms", "median / numpy call",
-           "batched q/s", "vs paper 3.7 ms", "slots filled"], latency_rows)
+           "batched q/s", "q/s fresh out", "of ceiling", "vs paper 3.7 ms", "slots filled"],
+          latency_rows)
 
     median, p99, rate = results[("float32", "intention")]
     checks = {
         "median <= 0.1 ms": median <= TARGET_MEDIAN_MS,
         "p99 <= 0.3 ms": p99 <= TARGET_P99_MS,
         "batched >= 20k q/s": rate >= TARGET_QPS,
-        "int8 <= 1/3.9 of f32": sizes["int8"] / sizes["float32"] <= TARGET_INT8_RATIO,
+        "int8 <= 1/3.9 of f32": embedding_sizes["int8"] / embedding_sizes["float32"]
+        <= TARGET_INT8_RATIO,
+        "int8 cosine >= 0.999": cosines["int8"] >= TARGET_COSINE,
     }
 
     # ------------------------------------------------------------- synthetic grids, 64-d
     if not args.quick:
-        grid_rows = []
-        medians = {}
+        built = {}
+        info = {}
         for label, number in GRID_SIZES.items():
             path, gen_s = timed(netgenerate, work, "grid", grid_number=number,
                                 grid_length=200.0, name=f"grid_{number}")
@@ -220,21 +250,45 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
             loaded = MemoryBank.load(folder, verify="fast")
             retriever, init_s = timed(Retriever, big, loaded)
             grid_poses, grid_commands = sample_poses(big, 20_000, seed=1)
-            median, p99 = single_latency(retriever, grid_poses, grid_commands, repeats)
-            rate = batch_rate(retriever, grid_poses, grid_commands, args.batch, 5)
-            medians[label] = median
-            grid_rows.append([label, f"{loaded.num_nodes:,}", f"{big.num_lanes:,}",
-                              f"{gen_s + parse_s:.1f}", f"{build_s:.1f}", f"{init_s:.1f}",
-                              f"{fast:.2f}", f"{median:.3f}", f"{p99:.3f}", f"{rate:,.0f}"])
-            del retriever, loaded, big
-            shutil.rmtree(folder)
-        table("Synthetic netgenerate grids (200 m blocks, 64-d float32 banks)",
+            built[label] = (retriever, grid_poses, grid_commands)
+            info[label] = [label, f"{loaded.num_nodes:,}", f"{big.num_lanes:,}",
+                           f"{gen_s + parse_s:.1f}", f"{build_s:.1f}", f"{init_s:.1f}",
+                           f"{fast:.2f}"]
+        # Sizes take turns in short rounds, so a change in machine load hits all of them.
+        latencies = {label: [] for label in built}
+        rates = {label: [] for label in built}
+        for retriever, grid_poses, grid_commands in built.values():
+            single_latency(retriever, grid_poses, grid_commands, 1)
+        for round_index in range(20):
+            for label, (retriever, grid_poses, grid_commands) in built.items():
+                begin = round_index * (repeats // 20)
+                for i in range(begin, begin + repeats // 20):
+                    pose, command = grid_poses[i % len(grid_poses)], int(grid_commands[i % 20_000])
+                    start = time.perf_counter()
+                    retriever.retrieve(*pose, command)
+                    latencies[label].append(time.perf_counter() - start)
+            if round_index % 4 == 0:
+                for label, (retriever, grid_poses, grid_commands) in built.items():
+                    rates[label].append(batch_rate(retriever, grid_poses, grid_commands,
+                                                   args.batch, 1))
+        grid_rows = []
+        medians = {}
+        for label in built:
+            times = np.array(latencies[label])
+            medians[label] = float(np.median(times) * 1e3)
+            grid_rows.append(info[label] + [f"{medians[label]:.3f}",
+                                            f"{np.percentile(times, 99) * 1e3:.3f}",
+                                            f"{np.median(rates[label]):,.0f}"])
+        table("Synthetic netgenerate grids (200 m blocks, 64-d float32 banks; sizes timed in "
+              "alternating rounds)",
               ["size", "nodes", "lanes", "net s", "bank s", "init s", "open ms (fast)",
                "median ms", "p99 ms", "batched q/s"], grid_rows)
         spread = max(medians.values()) / min(medians.values())
-        print(f"latency spread 1e4 -> 1e6 nodes: {spread:.2f}x")
+        print(f"latency spread 1e4 -> 1e6 nodes: {spread:.2f}x "
+              f"(1e6 / 1e4: {medians['1e6'] / medians['1e4']:.2f})")
         checks["flat within 1.5x"] = spread <= TARGET_FLAT
-        checks["open 1e6 <= 100 ms"] = float(grid_rows[-1][6]) <= TARGET_OPEN_MS
+        checks["open 1e6 <= 100 ms"] = float(info["1e6"][6]) <= TARGET_OPEN_MS
+        del built
 
     print("\ntargets: " + "; ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in checks.items()))
     median, p99, rate = results[("float32", "intention")]

@@ -188,12 +188,11 @@ def parse_commands(commands: np.ndarray, batch: int) -> np.ndarray:
     return commands.astype(np.int64)
 
 
-def _segment_table(graph: LaneGraph, vertices: np.ndarray) -> np.ndarray:
-    """float64 [5, K] per listed vertex: x, y, segment dx, dy, 1 / length^2 (0 if none).
-
-    Stored in start-index order so one query reads a contiguous column range."""
-    end = graph.segment_end[vertices]
-    ax, ay = graph.vertices[vertices, 0], graph.vertices[vertices, 1]
+def _segment_table(graph: LaneGraph) -> np.ndarray:
+    """float64 [5, V] per vertex: x, y, dx, dy of the segment leaving it, 1 / length^2 (0 for
+    a lane's last vertex, whose segment is the vertex itself)."""
+    end = graph.segment_end
+    ax, ay = graph.vertices[:, 0], graph.vertices[:, 1]
     dx, dy = graph.vertices[end, 0] - ax, graph.vertices[end, 1] - ay
     length2 = dx * dx + dy * dy
     inverse = np.where(length2 > 0, 1.0 / np.where(length2 > 0, length2, 1.0), 0.0)
@@ -203,7 +202,7 @@ def _segment_table(graph: LaneGraph, vertices: np.ndarray) -> np.ndarray:
 def _distances(x, y, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Squared distance from points (x, y) to listed segments and to their first vertex.
 
-    ``table`` is a [5, K] slice of :func:`_segment_table`. Returns (float64 [K] squared
+    ``table`` holds columns of :func:`_segment_table`. Returns (float64 [K] squared
     segment distance, complex128 [K] squared vertex distance + 1j * position), the complex
     form so one ``minimum.reduceat`` yields each run's nearest vertex and where it is.
     """
@@ -265,7 +264,7 @@ class Retriever:
     def __init__(self, graph: LaneGraph, bank: MemoryBank, num_priors: int = NUM_PRIORS,
                  strategy: str = "intention", *, bin_size: float = BIN_SIZE,
                  search_radius: float = SEARCH_RADIUS,
-                 heading_tolerance: float = HEADING_TOLERANCE, index_cell: float = 8.0,
+                 heading_tolerance: float = HEADING_TOLERANCE, index_cell: float = 10.0,
                  node_cell: float = 20.0, chunk: int = 256) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
@@ -298,7 +297,7 @@ class Retriever:
         self._lane_nodes = np.asarray(bank.lane_node_offsets, np.int64)
         if strategy == "intention":
             self._start_index = self._build_start_index(index_cell)
-            self._segments = _segment_table(graph, self._start_index.grid.items)
+            self._segments = _segment_table(graph)
             self._trees = build_trees(graph, self.lookahead)
         else:
             self._node_index = grid_index(node_xy, node_xy, node_cell)
@@ -398,7 +397,7 @@ class Retriever:
         first, stop = int(grid.offsets[cell]), int(grid.offsets[cell + 1])
         if first == stop:
             return -1, -1
-        segment2, closest = _distances(x, y, self._segments[:, first:stop])
+        segment2, closest = _distances(x, y, self._segments[:, grid.items[first:stop]])
         r0, r1 = int(index.run_offsets[cell]), int(index.run_offsets[cell + 1])
         local = index.run_start[r0:r1] - first
         near2 = np.minimum.reduceat(segment2, local)
@@ -513,7 +512,8 @@ class Retriever:
             return start, vertex
         position = _ranges(first, counts)
         query = np.repeat(np.arange(batch), counts)
-        segment2, closest = _distances(x[query], y[query], self._segments[:, position])
+        segment2, closest = _distances(x[query], y[query],
+                                       self._segments[:, grid.items[position]])
         run_first = index.run_offsets[cell]
         run_counts = index.run_offsets[cell + 1] - run_first
         run = _ranges(run_first, run_counts)
