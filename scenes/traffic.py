@@ -211,13 +211,22 @@ def _limit_turn_speeds(config: TrafficConfig) -> None:
     import libsumo
 
     for lane in libsumo.lane.getIDList():
-        if not lane.startswith(":"):
+        if not lane.startswith(":") or not _allows_cars(lane):
             continue
         limit = turn_speed_limit(
             np.array(libsumo.lane.getShape(lane)), config.turn_lateral_accel, config.turn_yaw_rate
         )
         if limit < libsumo.lane.getMaxSpeed(lane):
             libsumo.lane.setMaxSpeed(lane, max(limit, 1.0))
+
+
+def _allows_cars(lane: str) -> bool:
+    import libsumo
+
+    allowed = libsumo.lane.getAllowed(lane)
+    if allowed:
+        return "passenger" in allowed
+    return "passenger" not in libsumo.lane.getDisallowed(lane)
 
 
 def _passenger_edges() -> list[str]:
@@ -227,15 +236,8 @@ def _passenger_edges() -> list[str]:
     for edge in libsumo.edge.getIDList():
         if edge.startswith(":"):
             continue
-        lane = f"{edge}_0"
-        for k in range(libsumo.edge.getLaneNumber(edge)):
-            lane = f"{edge}_{k}"
-            allowed = libsumo.lane.getAllowed(lane)
-            if (not allowed and "passenger" not in libsumo.lane.getDisallowed(lane)) or (
-                "passenger" in allowed
-            ):
-                edges.append(edge)
-                break
+        if any(_allows_cars(f"{edge}_{k}") for k in range(libsumo.edge.getLaneNumber(edge))):
+            edges.append(edge)
     return sorted(edges)
 
 
