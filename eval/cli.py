@@ -6,7 +6,9 @@ import argparse
 import json
 import pathlib
 
-from eval import conditions, report, report_files, runner
+import numpy as np
+
+from eval import conditions, plots, report, report_files, runner
 
 
 def runs_from_args(checkpoints: list[str], labels: list[str] | None) -> list[runner.PlannerRun]:
@@ -82,4 +84,12 @@ def run_cli(args: argparse.Namespace) -> str:
     )  # fmt: skip
     tables = tables_for(results, splits, chosen, labels, args.table3)
     path = report_files.write_report(args.out, tables, results.evaluations, results.rows)
+    # Best and worst scenes of the last planner on each split, all planners drawn.
+    last = runs[-1]
+    for split in splits:
+        rows = results.rows[(last.label, last.seed, split.name, conditions.NOMINAL.name)]
+        scores = np.array([r.score if r.valid else np.nan for r in rows])
+        plans = {r.label: results.plans[(r.label, r.seed, split.name)] for r in runs}
+        plots.best_worst_figures(split.split, scores, plans, path.parent / "plots",
+                                 name=split.name, candidates=split.scored)
     return path.read_text() + f"\nreport written to {path.parent}"

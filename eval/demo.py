@@ -237,42 +237,24 @@ def scene_figures(
     config: DemoConfig, splits: dict[str, pathlib.Path], cache: pathlib.Path,
     out: pathlib.Path, count: int = 2,
 ) -> list[pathlib.Path]:
-    """BEV figures of the best and worst navhard stage-1 scenes of LTF + PriorEye (seed of
-    the first run), with the baseline's, PriorEye's and the human plans."""
-    from eval import plots, runner
+    """BEV figures of the best and worst navhard stage-1 scenes of LTF + PriorEye (first
+    seed), with the baseline's, PriorEye's and the human plans."""
+    from eval import plots
     from scenes.dataset import open_split
 
-    seed = config.seeds[0]
-    name = "navhard"
-    ours = cache / f"{_cache_name(PRIOREYE.label, seed, name, 'nominal')}"
-    base = cache / f"{_cache_name(BASELINE.label, seed, name, 'nominal')}"
-    if not (ours.with_suffix(".scores.npy").is_file() and base.with_suffix(".plans.npy").is_file()):
+    seed, name = config.seeds[0], "navhard"
+    ours = cache / _cache_name(PRIOREYE.label, seed, name, "nominal")
+    base = cache / _cache_name(BASELINE.label, seed, name, "nominal")
+    files = [pathlib.Path(f"{p}.{kind}.npy") for p in (ours, base) for kind in ("plans", "scores")]
+    if not all(f.is_file() for f in files):
         return []
+    our_plans, scores, base_plans, _ = (np.load(f, allow_pickle=False) for f in files)
     split = open_split(splits[name])
-    stage = np.asarray(split.arrays["stage"])
-    is_prev = np.asarray(split.arrays["is_prev"], dtype=bool)
-    scores = np.load(ours.with_suffix(".scores.npy"), allow_pickle=False)
-    scores = np.where((stage == 1) & ~is_prev, scores, np.nan)
-    view = runner.ScoredSplit(split=split, name=name, scenes=(), prepared=(), two_stage=True,
-                              scored=np.flatnonzero(np.isfinite(scores)))
-    best, worst = runner.best_and_worst(view, scores, count)
-    our_plans = np.load(ours.with_suffix(".plans.npy"), allow_pickle=False)
-    base_plans = np.load(base.with_suffix(".plans.npy"), allow_pickle=False)
-    base_scores = np.load(base.with_suffix(".scores.npy"), allow_pickle=False)
-    roadmap = split.roadmap()
-    paths = []
-    for kind, indices in (("best", best), ("worst", worst)):
-        for rank, index in enumerate(indices):
-            token = split.token(index)
-            title = (f"{name} token {index} ({kind} {rank + 1}): EPDMS PriorEye "
-                     f"{100 * scores[index]:.1f}, baseline {100 * base_scores[index]:.1f}")
-            paths.append(plots.bev_figure(
-                roadmap, token,
-                {"LTF": base_plans[index], "LTF + PriorEye": our_plans[index],
-                 "human": token.future},
-                out / "plots" / f"bev_{name}_{kind}{rank + 1}.png", title=title,
-            ))  # fmt: skip
-    return paths
+    stage1 = (np.asarray(split.arrays["stage"]) == 1) & ~np.asarray(split.arrays["is_prev"])
+    return plots.best_worst_figures(
+        split, scores, {BASELINE.label: base_plans, PRIOREYE.label: our_plans},
+        out / "plots", name=name, candidates=np.flatnonzero(stage1), count=count,
+    )  # fmt: skip
 
 
 def parser() -> argparse.ArgumentParser:

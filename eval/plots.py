@@ -99,3 +99,35 @@ def bev_figure(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def best_worst_figures(
+    split,
+    scores: np.ndarray,
+    plans: dict[str, np.ndarray],
+    out_dir: str | Path,
+    *,
+    name: str,
+    candidates: np.ndarray,
+    count: int = 2,
+) -> list[Path]:
+    """BEV figures of the `count` best and worst tokens of an open `scenes` split.
+
+    scores: float [T] token scores that rank the tokens (NaN = not scored); plans: label ->
+    float [T, 8, 3] plans drawn in every figure (the human log is added). Files:
+    `bev_<name>_best<k>.png`, `bev_<name>_worst<k>.png`.
+    """
+    from eval.runner import best_and_worst
+
+    best, worst = best_and_worst(candidates, scores, count)
+    roadmap = split.roadmap()
+    paths = []
+    for kind, indices in (("best", best), ("worst", worst)):
+        for rank, index in enumerate(indices):
+            token = split.token(index)
+            drawn = {label: poses[index] for label, poses in plans.items()}
+            drawn["human"] = token.future
+            title = f"{name} token {index} ({kind} {rank + 1}), EPDMS {100 * scores[index]:.1f}"
+            path = Path(out_dir) / f"bev_{name}_{kind}{rank + 1}.png"
+            paths.append(bev_figure(roadmap, token, drawn, path, title=title))
+    return paths

@@ -377,13 +377,14 @@ def evaluate_reference(
 
 
 def best_and_worst(
-    split: ScoredSplit, scores: np.ndarray, count: int = 2
+    candidates: np.ndarray, scores: np.ndarray, count: int = 2
 ) -> tuple[list[int], list[int]]:
-    """Token indices of the `count` highest and lowest scores among the reported tokens
-    (NaN = not scored, skipped), best first / worst first. scores: float [T]."""
+    """Token indices of the `count` highest and lowest scores among `candidates` (int
+    [k], e.g. `ScoredSplit.scored`; NaN scores = not scored, skipped), best first / worst
+    first. scores: float [T]."""
     scores = np.asarray(scores, dtype=np.float64)
-    candidates = [int(i) for i in split.scored if np.isfinite(scores[i])]
-    ordered = sorted(candidates, key=lambda i: (scores[i], i))
+    valid = [int(i) for i in np.asarray(candidates) if np.isfinite(scores[i])]
+    ordered = sorted(valid, key=lambda i: (scores[i], i))
     return ordered[::-1][:count], ordered[:count]
 
 

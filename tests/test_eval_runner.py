@@ -201,3 +201,5 @@ def test_cli_end_to_end_matches_the_library(world, nominal, tmp_path):
     assert "Table 1" in text and "Table 4" in text and "Frost" in text
     assert (out / "plots" / "table1_test.png").stat().st_size > 1000
     assert (out / "csv" / "table4_test.csv").read_text().count("\n") >= 3
+    for kind in ("best1", "worst1"):
+        assert (out / "plots" / f"bev_test_{kind}.png").stat().st_size > 1000
