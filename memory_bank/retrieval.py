@@ -202,9 +202,10 @@ def _segment_table(graph: LaneGraph) -> np.ndarray:
 def _distances(x, y, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Squared distance from points (x, y) to listed segments and to their first vertex.
 
-    ``table`` holds columns of :func:`_segment_table`. Returns (float64 [K] squared
-    segment distance, complex128 [K] squared vertex distance + 1j * position), the complex
-    form so one ``minimum.reduceat`` yields each run's nearest vertex and where it is.
+    ``table`` holds columns of :func:`_segment_table` ([5, K]); x, y are scalars or [K].
+    Returns (float64 [K] squared segment distance, complex128 [K] squared vertex distance
+    + 1j * position), the complex form so one ``minimum.reduceat`` yields each run's
+    nearest vertex and where it is (complex order is lexicographic).
     """
     px = x - table[0]
     py = y - table[1]
