@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from memory_bank import LaneGraph, MemoryBank, Retriever, netgenerate
+from memory_bank import LaneGraph, MemoryBank, Retriever, berlin_network, netgenerate
 from memory_bank.bank import Imperfections
 
 LEFT, FORWARD, RIGHT, UNKNOWN = range(4)
@@ -377,3 +377,17 @@ def test_batched_equals_single(sumo_graphs):
             np.testing.assert_array_equal(getattr(filled, field), getattr(batch, field))
         with pytest.raises(ValueError, match=r"out.embeddings is float32 \(119,"):
             retriever.retrieve_batch(poses, commands, out=buffer[1:])
+
+
+def test_fast_retriever_matches_reference_on_berlin():
+    """The shipped OSM Berlin network: curved connectors, split internal lanes, real widths."""
+    graph = LaneGraph.from_sumo(berlin_network())
+    bank = make_bank(graph, imperfections=Imperfections(missing_rate=0.05, seed=1))
+    retriever = Retriever(graph, bank)
+    poses, commands = random_poses(graph, 200, seed=3)
+    priors = retriever.retrieve_batch(poses, commands)
+    boxes = lane_boxes(graph)
+    for i, (pose, command) in enumerate(zip(poses, commands, strict=True)):
+        expected, _ = reference_nodes(graph, bank, boxes, *pose, int(command))
+        np.testing.assert_array_equal(priors.node_ids[i], expected, err_msg=f"pose {i}")
+    assert priors.mask.mean() > 0.4
