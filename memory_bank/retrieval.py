@@ -4,11 +4,15 @@ RETRIEVAL.md, as the authors' release does it: start lane within 5 m and 60 degr
 remaining length on it, a DFS over successor lanes to 100 m, the candidate whose turn angle
 fits the driving command, then the first bank node in each 5 m bin ahead of the ego.
 
-Everything is array code over precomputed tables, vectorised over a batch of poses; a
-single query is a batch of one, so single and batched calls give identical arrays:
-- a grid whose cells list every centerline vertex that can be near any point of the cell;
-- per start lane, the DFS tree of successor lanes for remaining length 0 (the largest one);
-  a query with remaining length r prunes it arithmetically (no graph walk per query).
+Queries read precomputed tables, never walk Python objects of the map:
+- a grid whose cells list every centerline vertex that can be near any point of the cell,
+  split into runs of one lane each;
+- per start lane, the DFS tree of successor lanes for remaining length 0 (the largest one),
+  with each node's turn angle; a query with remaining length r prunes it arithmetically;
+- the bank's per-lane node ranges, sorted along the lane.
+``Retriever.retrieve`` is a scalar path for one pose (few numpy calls), ``retrieve_batch``
+array code over many poses; both do the same arithmetic on the same tables, and the tests
+hold them equal element for element and equal to a slow reference of RETRIEVAL.md.
 """
 
 from __future__ import annotations
