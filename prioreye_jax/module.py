@@ -368,9 +368,21 @@ def _safe_norm(x: Array) -> Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
 
 
+def _project_memory(memory: Array, weights: Tree, config: Config) -> Array:
+    """Keys and values of memory rows: `[T, D] -> [T, 2D]` (LN_k first, official variant).
+
+    Rows are independent, so P (shared by every sample) is projected once, outside the
+    batch, and only the context rows are projected per sample.
+    """
+    if config.variant == "official":
+        memory = _layer_norm(memory, weights["k_norm"])
+    attention, dim = weights["attention"], config.dim
+    return memory @ attention["in_kernel"][:, dim:] + attention["in_bias"][None, dim:]
+
+
 def _attention(
     queries: Array,
-    memory: Array,
+    key_values: Array,
     valid: Array,
     weights: Tree,
     config: Config,
@@ -379,20 +391,22 @@ def _attention(
     """torch `nn.MultiheadAttention(q, M, M)` with key padding and attention dropout.
 
     Args:
-        queries: `[Q, D]`; memory: `[T, D]` (T = K + N); valid: `[T]` bool.
+        queries: `[Q, D]` (already layer-normed); key_values: projected memory `[T, 2D]`
+            (T = K + N, keys then values); valid: `[T]` bool.
         keep: dropout keep-mask `[H, Q, T]` bool (training), or None for no dropout.
     Returns:
         (attended `[Q, D]`, exactly zero for a query with no valid key;
          head-averaged attention weights before dropout `[Q, T]`).
     """
     dim, heads, head_dim = config.dim, config.num_heads, config.head_dim
+    count, slots = queries.shape[0], key_values.shape[0]
     w_in, b_in = weights["in_kernel"], weights["in_bias"]
     q = (queries @ w_in[:, :dim] + b_in[None, :dim]) * (1.0 / math.sqrt(head_dim))
-    kv = memory @ w_in[:, dim:] + b_in[None, dim:]  # [T, 2D]
-    q = q.reshape(q.shape[0], heads, head_dim)
-    k = kv[:, :dim].reshape(kv.shape[0], heads, head_dim)
-    v = kv[:, dim:].reshape(kv.shape[0], heads, head_dim)
-    scores = jnp.einsum("qhc,thc->hqt", q, k)
+    # Heads-major layouts so that both products are plain batched matmuls.
+    q = q.reshape(count, heads, head_dim).transpose(1, 0, 2)  # [H, Q, hd]
+    k = key_values[:, :dim].reshape(slots, heads, head_dim).transpose(1, 2, 0)  # [H, hd, T]
+    v = key_values[:, dim:].reshape(slots, heads, head_dim).transpose(1, 0, 2)  # [H, T, hd]
+    scores = jnp.matmul(q, k)  # [H, Q, T]
     scores = jnp.where(valid[None, None, :], scores, -jnp.inf)
     # Softmax that gives all-zero weights (not NaN) when every key is invalid.
     top = jax.lax.stop_gradient(jnp.max(scores, axis=-1, keepdims=True))
@@ -403,7 +417,7 @@ def _attention(
     mixed = probs
     if keep is not None:
         mixed = jnp.where(keep, probs * (1.0 / (1.0 - config.attention_dropout)), 0.0)
-    out = jnp.einsum("hqt,thc->qhc", mixed, v).reshape(queries.shape[0], dim)
+    out = jnp.matmul(mixed, v).transpose(1, 0, 2).reshape(count, dim)
     out = out @ weights["out_kernel"] + weights["out_bias"][None]
     if not config.use_persistent:
         out = jnp.where(jnp.any(valid), out, 0.0)
@@ -447,9 +461,9 @@ def _forward_one(
     priors = jnp.where(retained[:, None], priors, 0.0)
     anchors = jnp.where(retained[:, None], anchors, 0.0)
 
-    memory_parts, memory_valid = [], []
+    key_values, memory_valid = [], []
     if config.use_persistent:
-        memory_parts.append(weights["persistent"])
+        key_values.append(_project_memory(weights["persistent"], weights, config))
         memory_valid.append(jnp.ones((config.num_persistent,), bool))
     new_state = state
     if config.use_context:
@@ -461,15 +475,18 @@ def _forward_one(
             context = context + visual
         if config.use_spatial:
             context = context + sinusoid_2d(anchors, config.dim)
-        memory_parts.append(context)
+        key_values.append(_project_memory(context, weights, config))
         memory_valid.append(valid)
-    memory = jnp.concatenate(memory_parts, axis=0)
-    memory_valid = jnp.concatenate(memory_valid, axis=0)
 
     queries = _layer_norm(tokens, weights["q_norm"]) if official else tokens
-    if official:
-        memory = _layer_norm(memory, weights["k_norm"])
-    attended, probs = _attention(queries, memory, memory_valid, weights["attention"], config, keep)
+    attended, probs = _attention(
+        queries,
+        jnp.concatenate(key_values, axis=0),
+        jnp.concatenate(memory_valid, axis=0),
+        weights["attention"],
+        config,
+        keep,
+    )
     if official:
         attended = _layer_norm(attended, weights["m_norm"])
     gate = _gate(queries, attended, weights["gate"], config)
@@ -594,11 +611,30 @@ def apply(
             f"{expected_state}, got {jax.tree_util.tree_structure(state)}; pass the state "
             "returned by init or the converter"
         )
+    return _apply_compiled(params, state, S, V, X, mask, rng if needs_rng else None, train=train)
+
+
+@functools.partial(jax.jit, static_argnames="train")
+def _apply_compiled(
+    params: Params,
+    state: Tree,
+    S: Array,
+    V: Array,
+    X: Array,
+    mask: Array | None,
+    rng: Array | None,
+    *,
+    train: bool,
+) -> tuple[Array, Tree, dict[str, Array]]:
+    # Compiled once per (config, shapes, train): a call from eager code costs one XLA
+    # compile instead of one per primitive; under an outer jit it is simply inlined.
+    config = params.config
+    batched = S.ndim == 3
     dtype = S.dtype
     S, V, X = S.astype(jnp.float32), V.astype(jnp.float32), X.astype(jnp.float32)
     weights = params.weights
     keep = None
-    if needs_rng:
+    if rng is not None:
         # One draw for the whole batch: [B?, H, Q, T] keep-mask of the attention weights.
         slots = config.memory_slots + (V.shape[-2] if config.use_context else 0)
         shape = S.shape[:-1][:-1] + (config.num_heads, S.shape[-2], slots)

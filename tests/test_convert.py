@@ -3,77 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import numpy as np
 import pytest
 import torch
+from test_convert_reference import TorchMemoryModule
 from torch import nn
 
 import prioreye_jax as pe
 from prioreye_jax.convert import find_prefix, from_torch_state_dict, to_torch_state_dict
 
 PREFIX = "agent._transfuser_model._memory_module."
-
-
-class TorchMemoryModule(nn.Module):
-    """The official module written from MODULE.md with torch layers (keys as the release)."""
-
-    def __init__(self, dim=256, prior_dim=768, persistent=16, heads=8, dropout=0.5):
-        super().__init__()
-        self.dim = dim
-        self.persistent_memory = nn.Parameter(torch.randn(1, persistent, dim))
-        self.memory_projection = nn.Module()
-        self.memory_projection.projection = nn.Sequential(
-            nn.Conv1d(prior_dim, dim, kernel_size=1),
-            nn.BatchNorm1d(dim),
-            nn.ReLU(),
-            nn.Conv1d(dim, dim, kernel_size=3, padding=1),
-            nn.BatchNorm1d(dim),
-            nn.ReLU(),
-        )
-        self.memory_attention = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
-        self.memory_gate = nn.Sequential(
-            nn.Linear(2 * dim + 2, dim // 4), nn.GELU(), nn.Linear(dim // 4, dim)
-        )
-        nn.init.constant_(self.memory_gate[2].bias, -2.0)
-        self.fusion_norm = nn.LayerNorm(dim)
-        self.q_norm = nn.LayerNorm(dim)
-        self.k_norm = nn.LayerNorm(dim)
-        self.m_norm = nn.LayerNorm(dim)
-
-    def sinusoid(self, xy):
-        half = self.dim // 2
-        freq = torch.exp(torch.arange(0, half, 2).float() * (-math.log(10000.0) / half))
-
-        def encode(v):
-            angles = v[..., None] * freq
-            out = torch.zeros(*v.shape, half)
-            out[..., 0::2] = torch.sin(angles)
-            out[..., 1::2] = torch.cos(angles)
-            return out
-
-        return torch.cat([encode(xy[..., 0]), encode(xy[..., 1])], dim=-1)
-
-    def forward(self, S, V, X, mask):
-        batch = V.shape[0]
-        phi = self.memory_projection.projection(V.transpose(1, 2)).transpose(1, 2)
-        context = phi + self.sinusoid(X)
-        memory = torch.cat([self.persistent_memory.expand(batch, -1, -1), context], dim=1)
-        valid = (V.abs().sum(-1) != 0) & (X.norm(dim=-1) <= 100.0) & mask
-        persistent_valid = torch.ones(batch, self.persistent_memory.shape[1], dtype=torch.bool)
-        padding = ~torch.cat([persistent_valid, valid], dim=1)
-        q = self.q_norm(S)
-        keys = self.k_norm(memory)
-        attended, weights = self.memory_attention(
-            q, keys, keys, key_padding_mask=padding, need_weights=True
-        )
-        m = self.m_norm(attended)
-        d = (q - m).norm(dim=-1, keepdim=True) / math.sqrt(self.dim)
-        c = nn.functional.cosine_similarity(q, m, dim=-1, eps=1e-8).unsqueeze(-1)
-        gate = torch.sigmoid(self.memory_gate(torch.cat([q, m, d, c], dim=-1)))
-        return self.fusion_norm(S + gate * m), weights
 
 
 def _randomise_norms(module, seed):
@@ -132,7 +73,7 @@ def test_eval_outputs_match_torch(torch_module):
     torch_module.eval()
     with torch.no_grad():
         want, weights = torch_module(*(torch.from_numpy(a) for a in (S, V, X, mask)))
-    out, new_state, aux = jax.jit(pe.apply)(params, state, S, V, X, mask)
+    out, new_state, aux = pe.apply(params, state, S, V, X, mask)
     assert _rel_err(out, want.numpy()) < 1e-5
     k = config.num_persistent
     weights = weights.numpy()
@@ -158,9 +99,7 @@ def test_train_mode_matches_torch_batchnorm_update():
     S, V, X, mask = _inputs(batch=3, queries=5, slots=6, dim=32, prior_dim=24, seed=4)
     module.train()
     want, _ = module(*(torch.from_numpy(a) for a in (S, V, X, mask)))
-    out, new_state, _ = jax.jit(pe.apply, static_argnames="train")(
-        params, state, S, V, X, mask, train=True
-    )
+    out, new_state, _ = pe.apply(params, state, S, V, X, mask, train=True)
     assert _rel_err(out, want.detach().numpy()) < 1e-5
     after = to_torch_state_dict(params, new_state)
     expected = _state_dict(module)

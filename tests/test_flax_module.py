@@ -74,9 +74,9 @@ def test_linen_eval_equals_pure_apply(planner):
         "params": variables["params"]["memory"],
         "batch_stats": variables["batch_stats"]["memory"],
     }
-    out, aux = jax.jit(lambda v: memory.apply(v, S, V, X, mask, train=False))(memory_vars)
+    out, aux = memory.apply(memory_vars, S, V, X, mask, train=False)
     params = pe.Params(CONFIG, memory_vars["params"])
-    want, _, want_aux = jax.jit(pe.apply)(params, memory_vars["batch_stats"], S, V, X, mask)
+    want, _, want_aux = pe.apply(params, memory_vars["batch_stats"], S, V, X, mask)
     np.testing.assert_allclose(np.asarray(out), np.asarray(want), rtol=1e-6, atol=1e-6)
     for key in pe.AUX_KEYS:
         assert aux[key].shape == (3,)
@@ -87,7 +87,6 @@ def test_linen_train_updates_batch_stats_like_pure_apply(planner):
     model, variables = planner
     features, V, X, mask = _inputs(seed=2)
 
-    @jax.jit
     def train_step(variables, key):
         return model.apply(
             variables, features, V, X, mask, train=True,
@@ -103,8 +102,7 @@ def test_linen_train_updates_batch_stats_like_pure_apply(planner):
 
     params = variables["params"]
     S = jnp.asarray(features) @ params["encoder"]["kernel"] + params["encoder"]["bias"][None, None]
-    pure_train = jax.jit(pe.apply, static_argnames="train")
-    _, want_state, _ = pure_train(
+    _, want_state, _ = pe.apply(
         pe.Params(CONFIG, params["memory"]), variables["batch_stats"]["memory"], S, V, X, mask,
         train=True, rng=jax.random.key(0),
     )  # fmt: skip

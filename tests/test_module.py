@@ -220,17 +220,6 @@ def small():
     return randomise(params, state)
 
 
-TRACES: list[int] = []
-
-
-def _counted_apply(*args, **kwargs):
-    TRACES.append(1)  # Python side effect: runs once per trace, not once per call
-    return pe.apply(*args, **kwargs)
-
-
-apply_jit = jax.jit(_counted_apply, static_argnames="train")
-
-
 # ----------------------------------------------------------------------------- counts
 
 
@@ -275,10 +264,10 @@ def test_init_distributions_and_state():
 @pytest.mark.parametrize("train", [False, True], ids=["eval", "train"])
 def test_official_matches_numpy_reference(small, train):
     params, state = small
-    cfg = dataclasses.replace(SMALL, attention_dropout=0.0)
-    params = pe.Params(cfg, params.weights)
-    S, V, X, mask = make_inputs(cfg)
-    out, new_state, aux = apply_jit(params, state, S, V, X, mask, train=train)
+    if train:  # the reference has no dropout
+        params = pe.Params(dataclasses.replace(SMALL, attention_dropout=0.0), params.weights)
+    S, V, X, mask = make_inputs(SMALL)
+    out, new_state, aux = pe.apply(params, state, S, V, X, mask, train=train)
     ref_out, ref_state, ref_aux = reference(params, state, S, V, X, mask, train=train)
     assert rel_err(out, ref_out) < 1e-5
     for key in pe.AUX_KEYS:
@@ -303,7 +292,7 @@ def test_paper_variant_matches_numpy_reference():
     assert state == {}
     assert "q_norm" not in params.weights and set(params["phi"]) == {"linear"}
     S, V, X, mask = make_inputs(cfg, seed=2)
-    out, _, aux = apply_jit(params, state, S, V, X, mask)
+    out, _, aux = pe.apply(params, state, S, V, X, mask)
     ref_out, _, ref_aux = reference(params, state, S, V, X, mask)
     assert rel_err(out, ref_out) < 1e-5
     for key in pe.AUX_KEYS:
@@ -328,7 +317,7 @@ def test_ablations_match_numpy_reference(name):
     params, state = randomise(*pe.init(jax.random.key(7), cfg))
     S, V, X, mask = make_inputs(cfg, seed=4)
     V[1, :] = 0.0  # sample 1: every slot padding
-    out, _, aux = apply_jit(params, state, S, V, X, mask)
+    out, _, aux = pe.apply(params, state, S, V, X, mask)
     ref_out, _, ref_aux = reference(params, state, S, V, X, mask)
     assert rel_err(out, ref_out) < 1e-5
     for key in pe.AUX_KEYS:
@@ -369,14 +358,14 @@ def test_invalid_slots_change_nothing(small, train):
     params, state = small
     S, V, X, mask = make_inputs(SMALL, seed=6)
     rng = jax.random.key(2)
-    clean = apply_jit(params, state, S, V, X, mask, train=train, rng=rng)
+    clean = pe.apply(params, state, S, V, X, mask, train=train, rng=rng)
     garbage_v, garbage_x = V.copy(), X.copy()
     noise = np.random.default_rng(9)
     garbage_v[0, -1] = noise.normal(size=SMALL.prior_dim) * 50  # padded slot
     garbage_x[0, -1] = (1e4, -3e3)
     garbage_v[1, 2] = noise.normal(size=SMALL.prior_dim) * 50  # too-distant slot
     garbage_v[2, 0] = np.nan  # caller-masked slot
-    dirty = apply_jit(params, state, S, garbage_v, garbage_x, mask, train=train, rng=rng)
+    dirty = pe.apply(params, state, S, garbage_v, garbage_x, mask, train=train, rng=rng)
     for a, b in zip(
         jax.tree_util.tree_leaves(clean), jax.tree_util.tree_leaves(dirty), strict=True
     ):
@@ -387,7 +376,7 @@ def test_every_slot_invalid_puts_all_attention_on_persistent(small):
     params, state = small
     S, V, X, _ = make_inputs(SMALL, seed=8)
     mask = np.zeros((B, N), bool)
-    out, _, aux = apply_jit(params, state, S, V, X, mask)
+    out, _, aux = pe.apply(params, state, S, V, X, mask)
     assert np.isfinite(np.asarray(out)).all()
     np.testing.assert_allclose(np.asarray(aux["attention_persistent"]), 1.0, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(aux["attention_context"]), 0.0)
@@ -401,11 +390,11 @@ def test_nan_and_inf_slots_are_invalid_and_outputs_finite(small):
     bad_v[0, 1, 3] = np.nan
     bad_x[1, 4, 0] = np.inf
     bad_v[2, 3, :] = -np.inf
-    out, _, aux = apply_jit(params, state, S, bad_v, bad_x, mask)
+    out, _, aux = pe.apply(params, state, S, bad_v, bad_x, mask)
     assert np.isfinite(np.asarray(out)).all()
     expected_mask = mask.copy()
     expected_mask[0, 1] = expected_mask[1, 4] = expected_mask[2, 3] = False
-    want, _, want_aux = apply_jit(params, state, S, V, X, expected_mask)
+    want, _, want_aux = pe.apply(params, state, S, V, X, expected_mask)
     np.testing.assert_allclose(np.asarray(out), np.asarray(want), rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(aux["valid_priors"]), [4, 4, 4])
     np.testing.assert_array_equal(
@@ -474,29 +463,33 @@ def test_config_validation(fields, message):
 # ----------------------------------------------------------------------------- transforms
 
 
-def test_jit_equals_no_jit_and_batch_equals_single_calls(small):
+def test_jit_equals_eager_call_and_batch_equals_single_calls(small):
     params, state = small
     S, V, X, mask = make_inputs(SMALL, seed=14)
+    # An eager call runs apply's own compiled program; inside jax.jit it is inlined into
+    # the caller's program, which XLA compiles (and fuses) on its own.
     eager, _, eager_aux = pe.apply(params, state, S, V, X, mask)
-    jitted, _, jitted_aux = apply_jit(params, state, S, V, X, mask)
+    jitted, _, jitted_aux = jax.jit(pe.apply)(params, state, S, V, X, mask)
     np.testing.assert_allclose(np.asarray(jitted), np.asarray(eager), rtol=1e-6, atol=1e-6)
+    for key in pe.AUX_KEYS:
+        np.testing.assert_allclose(jitted_aux[key], eager_aux[key], rtol=1e-6, atol=1e-7)
     for b in range(B):
-        single, _, single_aux = apply_jit(params, state, S[b], V[b], X[b], mask[b])
+        single, _, single_aux = pe.apply(params, state, S[b], V[b], X[b], mask[b])
         assert single.shape == (Q, SMALL.dim)
-        np.testing.assert_allclose(np.asarray(single), np.asarray(jitted[b]), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(single), np.asarray(eager[b]), rtol=1e-6, atol=1e-6)
         for key in pe.AUX_KEYS:
             assert single_aux[key].shape == ()
-            np.testing.assert_allclose(single_aux[key], jitted_aux[key][b], rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(single_aux[key], eager_aux[key][b], rtol=1e-6, atol=1e-7)
 
 
 def test_dropout_is_deterministic_per_rng(small):
     params, state = small
     S, V, X, mask = make_inputs(SMALL, seed=16)
-    first, _, _ = apply_jit(params, state, S, V, X, mask, train=True, rng=jax.random.key(1))
-    again, _, _ = apply_jit(params, state, S, V, X, mask, train=True, rng=jax.random.key(1))
-    other, _, _ = apply_jit(params, state, S, V, X, mask, train=True, rng=jax.random.key(2))
+    first, _, _ = pe.apply(params, state, S, V, X, mask, train=True, rng=jax.random.key(1))
+    again, _, _ = pe.apply(params, state, S, V, X, mask, train=True, rng=jax.random.key(1))
+    other, _, _ = pe.apply(params, state, S, V, X, mask, train=True, rng=jax.random.key(2))
     no_drop = pe.Params(dataclasses.replace(SMALL, attention_dropout=0.0), params.weights)
-    plain, _, _ = apply_jit(no_drop, state, S, V, X, mask, train=True)
+    plain, _, _ = pe.apply(no_drop, state, S, V, X, mask, train=True)
     np.testing.assert_array_equal(np.asarray(first), np.asarray(again))
     assert np.max(np.abs(np.asarray(first) - np.asarray(other))) > 1e-3
     assert np.max(np.abs(np.asarray(first) - np.asarray(plain))) > 1e-3
@@ -504,11 +497,12 @@ def test_dropout_is_deterministic_per_rng(small):
 
 def test_no_retrace_for_same_shapes(small):
     params, state = small
-    apply_jit(params, state, *make_inputs(SMALL, seed=0))
-    traces = len(TRACES)
+    compiled = pe.module._apply_compiled
+    pe.apply(params, state, *make_inputs(SMALL, seed=0))
+    programs = compiled._cache_size()
     for seed in range(1, 4):  # new values, same shapes and config: no new trace
-        apply_jit(params, state, *make_inputs(SMALL, seed=seed))
-    assert traces >= 1 and len(TRACES) == traces
+        pe.apply(params, state, *make_inputs(SMALL, seed=seed))
+    assert programs >= 1 and compiled._cache_size() == programs
 
 
 def test_gradients_finite_including_a_sample_without_priors(small):
@@ -531,7 +525,7 @@ def test_gradients_finite_including_a_sample_without_priors(small):
 
 def test_gate_starts_near_closed():
     params, state = pe.init(jax.random.key(0), pe.Config())
-    S, V, X, mask = make_inputs(pe.Config(), seed=20, batch=2, queries=9, slots=8)
-    _, _, aux = apply_jit(params, state, S, V, X, mask)
+    S, V, X, mask = make_inputs(pe.Config(), seed=20, batch=2, queries=65, slots=20)
+    _, _, aux = pe.apply(params, state, S, V, X, mask)
     sigmoid_minus_two = 1 / (1 + math.exp(2.0))  # 0.1192, gate output bias -2
     np.testing.assert_allclose(np.asarray(aux["gate_mean"]), sigmoid_minus_two, atol=0.02)
