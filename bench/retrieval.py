@@ -79,30 +79,35 @@ def sample_poses(graph: LaneGraph, count: int, seed: int) -> tuple[np.ndarray, n
     return np.column_stack([xy, yaw]), rng.integers(0, 4, count)
 
 
-def single_latency(retriever: Retriever, poses, commands, repeats: int) -> tuple[float, float]:
-    """(median, p99) ms of ``retrieve`` over ``repeats`` poses after a warm-up."""
+def single_latency(retriever: Retriever, poses, commands,
+                   repeats: int) -> tuple[float, float, float, float]:
+    """(median, p99) ms of ``retrieve`` over ``repeats`` poses after a warm-up, wall clock and
+    this thread's CPU time (the latter leaves out time the scheduler gave to others)."""
     for i in range(min(200, len(poses))):
         retriever.retrieve(*poses[i], int(commands[i]))
-    times = []
+    wall, cpu = [], []
     for i in range(repeats):
         pose, command = poses[i % len(poses)], int(commands[i % len(poses)])
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         retriever.retrieve(*pose, command)
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3), float(np.percentile(times, 99) * 1e3)
+        cpu.append(time.thread_time() - start_cpu)
+        wall.append(time.perf_counter() - start)
+    return (float(np.median(wall) * 1e3), float(np.percentile(wall, 99) * 1e3),
+            float(np.median(cpu) * 1e3), float(np.percentile(cpu, 99) * 1e3))
 
 
 def batch_rate(retriever: Retriever, poses, commands, batch: int, repeats: int,
-               reuse: bool = True) -> float:
+               reuse: bool = True, workers: int = 1) -> float:
     """Median queries per second of ``retrieve_batch`` on batches of ``batch`` poses, filling
-    one reused output buffer (``reuse``) or fresh arrays each call."""
+    one reused output buffer (``reuse``) or fresh arrays each call, on ``workers`` threads."""
     buffer = retriever.retrieve_batch(poses[:batch], commands[:batch])
     rates = []
     for r in range(repeats):
         begin = (r * batch) % max(1, len(poses) - batch)
         part = slice(begin, begin + batch)
         start = time.perf_counter()
-        retriever.retrieve_batch(poses[part], commands[part], out=buffer if reuse else None)
+        retriever.retrieve_batch(poses[part], commands[part], out=buffer if reuse else None,
+                                 workers=workers)
         rates.append(batch / (time.perf_counter() - start))
     return float(np.median(rates))
 
@@ -206,23 +211,26 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
         for strategy in ("intention", "proximity"):
             retriever, init_s = timed(Retriever, graph, opened[dtype], strategy=strategy)
             count = repeats if strategy == "intention" else repeats // 4
-            median, p99 = single_latency(retriever, poses, commands, count)
+            median, p99, cpu_median, cpu_p99 = single_latency(retriever, poses, commands, count)
             tries = 5 if strategy == "intention" else 2
             rate = batch_rate(retriever, poses, commands, args.batch, tries)
             fresh = batch_rate(retriever, poses, commands, args.batch, tries, reuse=False)
+            threads = batch_rate(retriever, poses, commands, args.batch, tries, workers=2)
             filled = retriever.retrieve_batch(poses[:2000], commands[:2000]).mask.mean()
-            results[(dtype, strategy)] = (median, p99, rate)
+            results[(dtype, strategy)] = (median, p99, rate, cpu_median, cpu_p99)
             latency_rows.append([strategy, dtype, f"{init_s:.2f}", f"{median:.3f}", f"{p99:.3f}",
+                                 f"{cpu_median:.3f}", f"{cpu_p99:.3f}",
                                  f"{median * 1e3 / calibration:.0f}", f"{rate:,.0f}",
-                                 f"{fresh:,.0f}", f"{rate / ceiling:.2f}",
+                                 f"{fresh:,.0f}", f"{threads:,.0f}", f"{rate / ceiling:.2f}",
                                  f"{PAPER_MS / median:.0f}x", f"{filled:.2f}"])
     table(f"Retrieval on Berlin (N=20; batches of {args.batch}; 'ceiling' = q/s of the "
           "embedding gather alone)",
-          ["strategy", "bank", "init s", "median ms", "p99 ms", "median / numpy call",
-           "batched q/s", "q/s fresh out", "of ceiling", "vs paper 3.7 ms", "slots filled"],
+          ["strategy", "bank", "init s", "median ms", "p99 ms", "cpu median ms", "cpu p99 ms",
+           "median / numpy call", "batched q/s", "q/s fresh out", "q/s 2 threads",
+           "of ceiling", "vs paper 3.7 ms", "slots filled"],
           latency_rows)
 
-    median, p99, rate = results[("float32", "intention")]
+    median, p99, rate, _, _ = results[("float32", "intention")]
     checks = {
         "median <= 0.1 ms": median <= TARGET_MEDIAN_MS,
         "p99 <= 0.3 ms": p99 <= TARGET_P99_MS,
@@ -258,7 +266,7 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
         latencies = {label: [] for label in built}
         rates = {label: [] for label in built}
         for retriever, grid_poses, grid_commands in built.values():
-            single_latency(retriever, grid_poses, grid_commands, 1)
+            single_latency(retriever, grid_poses, grid_commands, 1)  # warm-up
         for round_index in range(20):
             for label, (retriever, grid_poses, grid_commands) in built.items():
                 begin = round_index * (repeats // 20)
@@ -291,9 +299,10 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
         del built
 
     print("\ntargets: " + "; ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in checks.items()))
-    median, p99, rate = results[("float32", "intention")]
+    median, p99, rate, cpu_median, cpu_p99 = results[("float32", "intention")]
     print(f"summary: Berlin intention retrieval median {median:.3f} ms, p99 {p99:.3f} ms "
-          f"({PAPER_MS / median:.0f}x under the paper's 3.7 ms), batched {rate:,.0f} q/s; "
+          f"(CPU time {cpu_median:.3f} / {cpu_p99:.3f} ms; {PAPER_MS / median:.0f}x under the "
+          f"paper's 3.7 ms), batched {rate:,.0f} q/s; "
           f"{sum(checks.values())}/{len(checks)} targets met (machine load "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     return 0

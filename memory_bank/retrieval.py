@@ -17,6 +17,7 @@ hold them equal element for element and equal to a slow reference of RETRIEVAL.m
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 
@@ -346,12 +347,13 @@ class Retriever:
         return self._assemble_one(x, y, yaw, nodes)
 
     def retrieve_batch(self, poses: np.ndarray, commands: np.ndarray, *,
-                       out: Priors | None = None) -> Priors:
+                       out: Priors | None = None, workers: int = 1) -> Priors:
         """Priors for B poses: ``poses`` float [B, 3] (x m, y m, yaw rad, map frame),
         ``commands`` int [B] in 0..3 or one-hot [B, 4]; arrays stacked as [B, N, ...].
 
         ``out``: Priors of the same shapes and dtypes to fill in place (reusing one buffer
         across calls saves allocating and first-touching B x N x Dm floats each time).
+        ``workers``: threads sharing the chunks of the batch (results do not depend on it).
         """
         poses = np.asarray(poses, np.float64)
         if poses.ndim != 2 or poses.shape[1] != 3:
@@ -359,6 +361,8 @@ class Retriever:
         if not np.all(np.isfinite(poses)):
             raise ValueError("poses hold NaN or inf; pass finite map-frame x, y (m), yaw (rad)")
         commands = parse_commands(commands, len(poses))
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
         batch, slots = len(poses), self.num_priors
         shapes = {"embeddings": ((batch, slots, self.bank.dim), np.float32),
                   "positions": ((batch, slots, 2), np.float32), "mask": ((batch, slots), bool),
@@ -371,14 +375,23 @@ class Retriever:
             if array.shape != shape or array.dtype != dtype:
                 raise ValueError(f"out.{name} is {array.dtype} {array.shape}, expected "
                                  f"{np.dtype(dtype)} {shape}")
-        for begin in range(0, batch, self.chunk):
-            part = slice(begin, min(begin + self.chunk, batch))
-            if self.strategy == "proximity":
-                nodes = self._nearest_nodes(poses[part])
-            else:
-                nodes = self._intention_nodes(poses[part], commands[part])
-            self._assemble_into(out, part, poses[part], nodes)
+        parts = [slice(begin, min(begin + self.chunk, batch))
+                 for begin in range(0, batch, self.chunk)]
+        if workers > 1 and len(parts) > 1:
+            # Chunks fill disjoint rows; numpy releases the GIL inside its larger loops.
+            with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+                list(pool.map(lambda part: self._fill(out, part, poses, commands), parts))
+        else:
+            for part in parts:
+                self._fill(out, part, poses, commands)
         return out
+
+    def _fill(self, out: Priors, part: slice, poses: np.ndarray, commands: np.ndarray) -> None:
+        if self.strategy == "proximity":
+            nodes = self._nearest_nodes(poses[part])
+        else:
+            nodes = self._intention_nodes(poses[part], commands[part])
+        self._assemble_into(out, part, poses[part], nodes)
 
     def route(self, x: float, y: float, yaw: float, command: int) -> np.ndarray:
         """Lane indices (int64) of the path the intention strategy picks; empty if none."""

@@ -369,6 +369,9 @@ def test_batched_equals_single(sumo_graphs):
             single = retriever.retrieve(*poses[i], int(commands[i]))
             for field in ("embeddings", "positions", "mask", "lane_ids", "node_ids"):
                 np.testing.assert_array_equal(getattr(batch, field)[i], getattr(single, field))
+        threaded = retriever.retrieve_batch(poses, commands, workers=3)
+        for field in ("embeddings", "positions", "mask", "lane_ids", "node_ids"):
+            np.testing.assert_array_equal(getattr(threaded, field), getattr(batch, field))
         # Filling a reused buffer (with stale values in it) gives the same arrays.
         buffer = retriever.retrieve_batch(poses[::-1], commands[::-1])
         filled = retriever.retrieve_batch(poses, commands, out=buffer)
