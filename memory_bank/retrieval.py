@@ -334,17 +334,21 @@ class Retriever:
 
     def retrieve(self, x: float, y: float, yaw: float, command: int | np.ndarray) -> Priors:
         """Priors for one map-frame pose (x, y m; yaw rad) and command (0..3 or one-hot [4])."""
-        command = np.asarray(command)
-        commands = command[None] if command.ndim == 1 else np.array([command])
-        pose = np.array([x, y, yaw], np.float64)
-        if not np.all(np.isfinite(pose)):
+        x, y, yaw = float(x), float(y), float(yaw)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)):
             raise ValueError("pose holds NaN or inf; pass finite map-frame x, y (m), yaw (rad)")
-        code = int(parse_commands(commands, 1)[0])
+        if isinstance(command, int | np.integer) and not isinstance(command, bool):
+            code = int(command)
+            if not 0 <= code <= 3:
+                raise ValueError(f"commands must lie in 0..3 ({', '.join(COMMANDS)}), got "
+                                 f"{code}")
+        else:
+            command = np.asarray(command)
+            commands = command[None] if command.ndim == 1 else np.array([command])
+            code = int(parse_commands(commands, 1)[0])
         if self.strategy == "proximity":
-            return self.retrieve_batch(pose[None], np.array([code]))[0]
-        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
-        nodes = self._nodes_one(x, y, yaw, code)
-        return self._assemble_one(x, y, yaw, nodes)
+            return self.retrieve_batch(np.array([[x, y, yaw]]), np.array([code]))[0]
+        return self._assemble_one(yaw, *self._nodes_one(x, y, yaw, code))
 
     def retrieve_batch(self, poses: np.ndarray, commands: np.ndarray, *,
                        out: Priors | None = None, workers: int = 1) -> Priors:
@@ -451,13 +455,14 @@ class Retriever:
             node = int(trees.parent[node])
         return path[::-1]
 
-    def _nodes_one(self, x: float, y: float, yaw: float, command: int) -> np.ndarray:
-        """Node index per slot, int64 [N], -1 for empty slots (RETRIEVAL.md steps 1-6)."""
-        slots = self.num_priors
-        out = np.full(slots, -1, np.int64)
+    def _nodes_one(self, x: float, y: float, yaw: float,
+                   command: int) -> tuple[list[int], list[int], list[float], list[float]]:
+        """Filled slots of one pose (RETRIEVAL.md steps 1-6): slot indices, node indices and
+        the nodes' offsets from the ego (dx, dy map frame, m), in slot order."""
+        filled: tuple[list[int], list[int], list[float], list[float]] = ([], [], [], [])
         start, vertex = self._start_one(x, y, yaw)
         if start < 0:
-            return out
+            return filled
         path = self._path_one(self._choose_one(start, vertex, command))
         offsets = self._lane_nodes
         if len(path) == 1:
@@ -465,53 +470,50 @@ class Retriever:
         else:
             nodes = np.concatenate([np.arange(offsets[lane], offsets[lane + 1])
                                     for lane in path])
-        dx = self._node_x[nodes] - x
-        dy = self._node_y[nodes] - y
-        ahead = np.flatnonzero(dx * math.cos(yaw) + dy * math.sin(yaw) >= 0)
-        if len(ahead) == 0:
-            return out
-        nodes, dx, dy = nodes[ahead], dx[ahead], dy[ahead]
-        # Steps: ego to the first node, then node to node (same arithmetic as the batch path).
-        sx = self._node_x[nodes]
-        sy = self._node_y[nodes]
-        sx[1:] -= sx[:-1].copy()
-        sy[1:] -= sy[:-1].copy()
-        sx[0], sy[0] = dx[0], dy[0]
-        cumulative = np.cumsum(np.hypot(sx, sy))
-        count = int(np.searchsorted(cumulative, self.lookahead, side="right"))
-        slot = np.floor(cumulative[:count] / self.bin_size).astype(np.int64)
-        count = int(np.searchsorted(slot, slots))
-        if count == 0:
-            return out
-        slot, nodes = slot[:count], nodes[:count]
-        fresh = np.flatnonzero(slot[1:] != slot[:-1]) + 1
-        out[slot[0]] = nodes[0]
-        out[slot[fresh]] = nodes[fresh]
-        return out
+        # Few nodes per query: a plain loop beats a dozen numpy calls. Same float64
+        # operations in the same order as the batch path, so results agree to the bit.
+        dxs = (self._node_x[nodes] - x).tolist()
+        dys = (self._node_y[nodes] - y).tolist()
+        cos, sin = math.cos(yaw), math.sin(yaw)
+        lookahead, bin_size, slots = self.lookahead, self.bin_size, self.num_priors
+        cumulative, previous_x, previous_y, last = 0.0, 0.0, 0.0, -1
+        for node, dx, dy in zip(nodes.tolist(), dxs, dys, strict=True):
+            if dx * cos + dy * sin < 0:
+                continue  # behind the ego
+            ex, ey = dx - previous_x, dy - previous_y
+            cumulative += math.sqrt(ex * ex + ey * ey)
+            slot = int(cumulative / bin_size)
+            if cumulative > lookahead or slot >= slots:
+                break
+            if slot != last:
+                for values, value in zip(filled, (slot, node, dx, dy), strict=True):
+                    values.append(value)
+                last = slot
+            previous_x, previous_y = dx, dy
+        return filled
 
-    def _assemble_one(self, x: float, y: float, yaw: float, nodes: np.ndarray) -> Priors:
-        """Priors of node indices int64 [N] (-1 empty) seen from one pose."""
-        slots = self.num_priors
-        mask = nodes >= 0
-        if not mask.any():
-            return Priors(embeddings=np.zeros((slots, self.bank.dim), np.float32),
-                          positions=np.zeros((slots, 2), np.float32), mask=mask,
-                          lane_ids=np.full(slots, -1, np.int32),
-                          node_ids=nodes.astype(np.int32))
-        empty = ~mask
-        picked = np.where(mask, nodes, 0)
-        embeddings = self.bank.embedding(picked)
-        embeddings[empty] = 0.0
-        cos, sin = math.cos(-yaw), math.sin(-yaw)
-        dx = self._node_x[picked] - x
-        dy = self._node_y[picked] - y
-        positions = np.empty((slots, 2), np.float32)
-        positions[:, 0] = dx * cos - dy * sin
-        positions[:, 1] = dx * sin + dy * cos
-        positions[empty] = 0.0
-        return Priors(embeddings=embeddings, positions=positions, mask=mask,
-                      lane_ids=np.where(mask, self._node_lane[picked], -1).astype(np.int32),
-                      node_ids=nodes.astype(np.int32))
+    def _assemble_one(self, yaw: float, slots: list[int], nodes: list[int],
+                      dxs: list[float], dys: list[float]) -> Priors:
+        """Priors of one pose from its filled slots (see :meth:`_nodes_one`)."""
+        count = self.num_priors
+        embeddings = np.zeros((count, self.bank.dim), np.float32)
+        positions = np.zeros((count, 2), np.float32)
+        mask = np.zeros(count, bool)
+        lanes = np.full(count, -1, np.int32)
+        node_ids = np.full(count, -1, np.int32)
+        if slots:
+            where = np.array(slots, np.intp)
+            picked = np.array(nodes, np.int64)
+            dx, dy = np.array(dxs), np.array(dys)
+            embeddings[where] = self.bank.embedding(picked)
+            cos, sin = math.cos(-yaw), math.sin(-yaw)
+            positions[where, 0] = dx * cos - dy * sin
+            positions[where, 1] = dx * sin + dy * cos
+            mask[where] = True
+            lanes[where] = self._node_lane[picked]
+            node_ids[where] = picked
+        return Priors(embeddings=embeddings, positions=positions, mask=mask, lane_ids=lanes,
+                      node_ids=node_ids)
 
     # --------------------------------------------------------------------- many poses, arrays
 
@@ -609,29 +611,29 @@ class Retriever:
         counts = self._lane_nodes[lane + 1] - first
         node = _ranges(first, counts)
         owner = np.repeat(query, counts)
-        nx = self._node_x[node]
-        ny = self._node_y[node]
-        x, y = poses[owner, 0], poses[owner, 1]
+        dx = self._node_x[node] - poses[owner, 0]
+        dy = self._node_y[node] - poses[owner, 1]
         # math.cos, not np.cos: the scalar path uses it, and the two must agree to the bit.
         cos = np.array([math.cos(v) for v in poses[:, 2].tolist()])
         sin = np.array([math.sin(v) for v in poses[:, 2].tolist()])
-        ahead = np.flatnonzero((nx - x) * cos[owner] + (ny - y) * sin[owner] >= 0)
-        node, owner, nx, ny = node[ahead], owner[ahead], nx[ahead], ny[ahead]
+        ahead = np.flatnonzero(dx * cos[owner] + dy * sin[owner] >= 0)
+        node, owner, dx, dy = node[ahead], owner[ahead], dx[ahead], dy[ahead]
         if len(node) == 0:
             return nodes
-        # Each query's running distance is the cumsum of its own row, as in the scalar path.
+        # Steps: ego to the first node, then node to node; each query's running distance is
+        # the cumsum of its own row (sequential, as in the scalar path).
         heads = _first_of_groups(owner)
         head_at = np.flatnonzero(heads)
         column = np.arange(len(node)) - np.repeat(head_at, np.diff(np.r_[head_at, len(node)]))
         previous_x = np.empty(len(node))
         previous_y = np.empty(len(node))
-        previous_x[1:], previous_y[1:] = nx[:-1], ny[:-1]
-        previous_x[heads], previous_y[heads] = poses[owner[heads], 0], poses[owner[heads], 1]
-        step = np.hypot(nx - previous_x, ny - previous_y)
+        previous_x[1:], previous_y[1:] = dx[:-1], dy[:-1]
+        previous_x[heads], previous_y[heads] = 0.0, 0.0
+        ex, ey = dx - previous_x, dy - previous_y
         table = np.full((batch, int(column.max()) + 1), np.inf)
-        table[owner, column] = step
+        table[owner, column] = np.sqrt(ex * ex + ey * ey)
         cumulative = np.cumsum(table, axis=1)[owner, column]
-        slot = np.floor(cumulative / self.bin_size).astype(np.int64)
+        slot = (cumulative / self.bin_size).astype(np.int64)
         keep = np.flatnonzero((cumulative <= self.lookahead) & (slot < slots))
         owner, slot, node = owner[keep], slot[keep], node[keep]
         fresh = _first_of_groups(owner * (slots + 1) + slot)
