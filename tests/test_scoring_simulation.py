@@ -64,6 +64,29 @@ def test_tracker_follows_a_straight_constant_speed_plan_within_centimetres() -> 
     np.testing.assert_allclose(states[0, :, State.HEADING], heading, atol=1e-9)
 
 
+@pytest.mark.parametrize("radius, speed", [(8.0, 2.0), (9.0, 1.5), (10.0, 3.0)])
+def test_tracker_follows_a_slow_tight_turn_within_centimetres(radius: float, speed: float) -> None:
+    # A rear axle on a circle of `radius` at constant `speed`, heading tangent (a
+    # kinematically consistent log) and the steady-state steering atan(L / R) at t = 0.
+    wheel_base = CONFIG.vehicle.wheel_base
+    steady_steer = np.arctan(wheel_base / radius)
+    phase = speed * 0.5 * np.arange(1, 9) / radius
+    plans = np.stack([radius * np.sin(phase), radius * (1 - np.cos(phase)), phase], -1)[None]
+    start = start_state(speed)
+    start[State.STEER] = steady_steer
+    start[State.YAW_RATE] = speed / radius
+    reference, states = simulate_plans(start, plans, CONFIG)
+    # Distance from the circle centred at (0, R), computed from the geometry alone.
+    radial = np.abs(np.hypot(states[0, :, State.X], states[0, :, State.Y] - radius) - radius)
+    # The 0.5 s poses are joined by chords (sagitta up to 3 cm here): a few cm of slack.
+    assert radial.max() < 0.08
+    error = np.linalg.norm(states[0, :, :2] - reference[0, :, :2], axis=-1)
+    assert error.max() < 0.12
+    np.testing.assert_allclose(states[0, :, State.STEER], steady_steer, atol=0.02)
+    np.testing.assert_allclose(states[0, :, State.VX], speed, atol=0.05)
+    np.testing.assert_allclose(states[0, :, State.YAW_RATE], speed / radius, rtol=0.03)
+
+
 def test_tracker_reaches_a_lateral_offset_and_speed_change() -> None:
     # Plan: accelerate 10 -> 14 m/s and move 1 m left; the tracker gets there smoothly.
     t = 0.5 * np.arange(1, 9)
