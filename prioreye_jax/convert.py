@@ -147,6 +147,8 @@ def from_torch_state_dict(
                 f"{prefix}{key} has shape {arrays[key].shape}, expected {shapes[key]} for {config}"
             )
 
+    dim = config.dim
+
     def f32(key: str, transform: Any = None) -> jax.Array:
         value = np.asarray(arrays[key], np.float32)
         return jnp.asarray(value if transform is None else transform(value))
@@ -167,18 +169,24 @@ def from_torch_state_dict(
                 "bias": f32(f"{PHI}0.bias"),
             },
             "bn1": affine(f"{PHI}1"),
-            # torch [out, in, tap] -> [tap, in, out]
+            # torch [out, in, tap] -> [in, tap, out]
             "conv3": {
-                "kernel": f32(f"{PHI}3.weight", lambda w: w.transpose(2, 1, 0)),
+                "kernel": f32(f"{PHI}3.weight", lambda w: w.transpose(1, 2, 0)),
                 "bias": f32(f"{PHI}3.bias"),
             },
             "bn3": affine(f"{PHI}4"),
         }
     weights["attention"] = {
-        "in_kernel": f32("memory_attention.in_proj_weight", np.transpose),
-        "in_bias": f32("memory_attention.in_proj_bias"),
-        "out_kernel": f32("memory_attention.out_proj.weight", np.transpose),
-        "out_bias": f32("memory_attention.out_proj.bias"),
+        # torch packs [q; k; v] rows in one [3D, D] in-projection
+        "query": {
+            "kernel": f32("memory_attention.in_proj_weight", lambda w: w[:dim].T),
+            "bias": f32("memory_attention.in_proj_bias", lambda b: b[:dim]),
+        },
+        "key_value": {
+            "kernel": f32("memory_attention.in_proj_weight", lambda w: w[dim:].T),
+            "bias": f32("memory_attention.in_proj_bias", lambda b: b[dim:]),
+        },
+        "out": linear("memory_attention.out_proj"),
     }
     weights["gate"] = {"hidden": linear("memory_gate.0"), "out": linear("memory_gate.2")}
     for norm in NORMS:
@@ -219,7 +227,7 @@ def to_torch_state_dict(
         phi = w["phi"]
         put(f"{PHI}0.weight", phi["conv1"]["kernel"].T[:, :, None])
         put(f"{PHI}0.bias", phi["conv1"]["bias"])
-        put(f"{PHI}3.weight", phi["conv3"]["kernel"].transpose(2, 1, 0))
+        put(f"{PHI}3.weight", phi["conv3"]["kernel"].transpose(2, 0, 1))
         put(f"{PHI}3.bias", phi["conv3"]["bias"])
         for name, index in (("bn1", 1), ("bn3", 4)):
             stats = state["phi"][name]
@@ -229,10 +237,12 @@ def to_torch_state_dict(
             put(f"{PHI}{index}.running_var", np.asarray(stats["var"]))
             put(f"{PHI}{index}.num_batches_tracked", np.asarray(stats["count"], np.int64))
     attention = w["attention"]
-    put("memory_attention.in_proj_weight", attention["in_kernel"].T)
-    put("memory_attention.in_proj_bias", attention["in_bias"])
-    put("memory_attention.out_proj.weight", attention["out_kernel"].T)
-    put("memory_attention.out_proj.bias", attention["out_bias"])
+    in_kernel = np.concatenate([attention["query"]["kernel"], attention["key_value"]["kernel"]], 1)
+    put("memory_attention.in_proj_weight", in_kernel.T)
+    in_bias = np.concatenate([attention["query"]["bias"], attention["key_value"]["bias"]])
+    put("memory_attention.in_proj_bias", in_bias)
+    put("memory_attention.out_proj.weight", attention["out"]["kernel"].T)
+    put("memory_attention.out_proj.bias", attention["out"]["bias"])
     for index, name in ((0, "hidden"), (2, "out")):
         put(f"memory_gate.{index}.weight", w["gate"][name]["kernel"].T)
         put(f"memory_gate.{index}.bias", w["gate"][name]["bias"])

@@ -50,11 +50,12 @@ class Params:
         persistent                 [K, D]           (if use_persistent)
         phi.conv1.kernel/bias      [Dm, D] / [D]    (official, if phi is used)
         phi.bn1.scale/bias         [D]
-        phi.conv3.kernel/bias      [3, D, D] / [D]  (tap, in, out; tap 0 reads slot n-1)
+        phi.conv3.kernel/bias      [D, 3, D] / [D]  (in, tap, out; tap 0 reads slot n-1)
         phi.bn3.scale/bias         [D]
         phi.linear.kernel/bias     [Dm, D] / [D]    (paper variant)
-        attention.in_kernel/in_bias     [D, 3D] / [3D]  (columns: q, k, v)
-        attention.out_kernel/out_bias   [D, D] / [D]
+        attention.query.kernel/bias      [D, D] / [D]
+        attention.key_value.kernel/bias  [D, 2D] / [2D]  (columns: k, then v)
+        attention.out.kernel/bias        [D, D] / [D]
         gate.hidden.kernel/bias    [2D + n_cues, D/4] / [D/4]
         gate.out.kernel/bias       [D/4, D] / [D]
         q_norm, k_norm, m_norm, fusion_norm: scale/bias [D]   (official)
@@ -128,7 +129,7 @@ def _uniform_blocks(key: Array, blocks: list[tuple[tuple[int, ...], float]]) -> 
 def _dense_blocks(fan_in: int, fan_out: int, taps: int = 1) -> list[tuple[tuple[int, ...], float]]:
     """torch Linear / Conv1d default init, U(+-1/sqrt(fan_in)) for kernel and bias."""
     bound = 1.0 / math.sqrt(fan_in * taps)
-    shape = (fan_in, fan_out) if taps == 1 else (taps, fan_in, fan_out)
+    shape = (fan_in, fan_out) if taps == 1 else (fan_in, taps, fan_out)
     return [(shape, bound), ((fan_out,), bound)]
 
 
@@ -157,14 +158,14 @@ def _init_attention(key: Array, config: Config) -> Tree:
     # torch MultiheadAttention: xavier_uniform on the packed [3D, D] weight, zero biases,
     # out_proj with the Linear default.
     xavier = math.sqrt(6.0 / (3 * dim + dim))
-    in_kernel, out_kernel = _uniform_blocks(
-        key, [((dim, 3 * dim), xavier), ((dim, dim), 1.0 / math.sqrt(dim))]
+    query, key_value, out = _uniform_blocks(
+        key,
+        [((dim, dim), xavier), ((dim, 2 * dim), xavier), ((dim, dim), 1.0 / math.sqrt(dim))],
     )
     return {
-        "in_kernel": in_kernel,
-        "in_bias": jnp.zeros((3 * dim,), jnp.float32),
-        "out_kernel": out_kernel,
-        "out_bias": jnp.zeros((dim,), jnp.float32),
+        "query": {"kernel": query, "bias": jnp.zeros((dim,), jnp.float32)},
+        "key_value": {"kernel": key_value, "bias": jnp.zeros((2 * dim,), jnp.float32)},
+        "out": {"kernel": out, "bias": jnp.zeros((dim,), jnp.float32)},
     }
 
 
@@ -335,12 +336,12 @@ def _phi(
     h = _linear(priors, weights["conv1"])
     h, bn1 = _batch_norm(h, weights["bn1"], stats["bn1"], train=train, axis_name=axis_name)
     h = jax.nn.relu(h)
-    # Kernel-3 cross-correlation with zero padding as one matmul: [h[n-1]; h[n]; h[n+1]].
-    padded = jnp.pad(h, ((1, 1), (0, 0)))
-    slots = h.shape[0]
-    taps = jnp.concatenate([padded[:slots], h, padded[2:]], axis=-1)  # [N, 3D]
-    kernel = weights["conv3"]["kernel"].reshape(3 * config.dim, config.dim)
-    h = taps @ kernel + weights["conv3"]["bias"][None]
+    # Kernel-3 cross-correlation with zero padding: one matmul gives every tap's product,
+    # y[n] = z[n-1, tap 0] + z[n, tap 1] + z[n+1, tap 2] (one fused shift-and-add).
+    slots, dim = h.shape[0], config.dim
+    z = (h @ weights["conv3"]["kernel"].reshape(dim, 3 * dim)).reshape(slots, 3, dim)
+    padded = jnp.pad(z, ((1, 1), (0, 0), (0, 0)))
+    h = padded[:slots, 0] + z[:, 1] + padded[2:, 2] + weights["conv3"]["bias"][None]
     h, bn3 = _batch_norm(h, weights["bn3"], stats["bn3"], train=train, axis_name=axis_name)
     return jax.nn.relu(h), {"phi": {"bn1": bn1, "bn3": bn3}}
 
@@ -376,8 +377,7 @@ def _project_memory(memory: Array, weights: Tree, config: Config) -> Array:
     """
     if config.variant == "official":
         memory = _layer_norm(memory, weights["k_norm"])
-    attention, dim = weights["attention"], config.dim
-    return memory @ attention["in_kernel"][:, dim:] + attention["in_bias"][None, dim:]
+    return _linear(memory, weights["attention"]["key_value"])
 
 
 def _attention(
@@ -400,8 +400,7 @@ def _attention(
     """
     dim, heads, head_dim = config.dim, config.num_heads, config.head_dim
     count, slots = queries.shape[0], key_values.shape[0]
-    w_in, b_in = weights["in_kernel"], weights["in_bias"]
-    q = (queries @ w_in[:, :dim] + b_in[None, :dim]) * (1.0 / math.sqrt(head_dim))
+    q = _linear(queries, weights["query"]) * (1.0 / math.sqrt(head_dim))
     # Heads-major layouts so that both products are plain batched matmuls.
     q = q.reshape(count, heads, head_dim).transpose(1, 0, 2)  # [H, Q, hd]
     k = key_values[:, :dim].reshape(slots, heads, head_dim).transpose(1, 2, 0)  # [H, hd, T]
@@ -418,7 +417,7 @@ def _attention(
     if keep is not None:
         mixed = jnp.where(keep, probs * (1.0 / (1.0 - config.attention_dropout)), 0.0)
     out = jnp.matmul(mixed, v).transpose(1, 0, 2).reshape(count, dim)
-    out = out @ weights["out_kernel"] + weights["out_bias"][None]
+    out = _linear(out, weights["out"])
     if not config.use_persistent:
         out = jnp.where(jnp.any(valid), out, 0.0)
     return out, jnp.mean(probs, axis=0)

@@ -141,13 +141,14 @@ def test_params_round_trip_and_layouts():
         strict=True,
     ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # layouts: torch Conv1d [out, in, tap] vs ours [tap, in, out]; Linear [out, in] vs [in, out]
+    # layouts: torch Conv1d [out, in, tap] vs ours [in, tap, out]; Linear [out, in] vs [in, out]
     conv3 = torch_dict["memory_projection.projection.3.weight"]
     ours = np.asarray(params["phi"]["conv3"]["kernel"])
     assert conv3.shape == (16, 16, 3)
-    assert conv3[5, 7, 2] == ours[2, 7, 5]
-    in_proj = torch_dict["memory_attention.in_proj_weight"]
-    assert in_proj[20, 3] == np.asarray(params["attention"]["in_kernel"])[3, 20]
+    assert conv3[5, 7, 2] == ours[7, 2, 5]
+    in_proj = torch_dict["memory_attention.in_proj_weight"]  # rows q (0-15), k, v
+    assert in_proj[5, 3] == np.asarray(params["attention"]["query"]["kernel"])[3, 5]
+    assert in_proj[20, 3] == np.asarray(params["attention"]["key_value"]["kernel"])[3, 4]
     assert torch_dict["persistent_memory"].shape == (1, 4, 16)
 
 

@@ -102,7 +102,7 @@ def reference(params, state, S, V, X, mask, *, train=False):
                     for tap in range(3):
                         source = n + tap - 1
                         if 0 <= source < slots:
-                            conv[b, n] += h[b, source] @ phi["conv3"]["kernel"][tap]
+                            conv[b, n] += h[b, source] @ phi["conv3"]["kernel"][:, tap]
             h, bn3 = _ref_batch_norm(conv, phi["bn3"], st["phi"]["bn3"], train)
             context = context + np.maximum(h, 0.0)
             new_state = {"phi": {"bn1": bn1, "bn3": bn3}}
@@ -125,9 +125,10 @@ def reference(params, state, S, V, X, mask, *, train=False):
         memory = np.concatenate(mem, 0)
         q_in = _ref_layer_norm(S[b], w["q_norm"]) if official else S[b]
         m_in = _ref_layer_norm(memory, w["k_norm"]) if official else memory
-        q = q_in @ att["in_kernel"][:, :dim] + att["in_bias"][:dim]
-        k = m_in @ att["in_kernel"][:, dim : 2 * dim] + att["in_bias"][dim : 2 * dim]
-        v = m_in @ att["in_kernel"][:, 2 * dim :] + att["in_bias"][2 * dim :]
+        q = q_in @ att["query"]["kernel"] + att["query"]["bias"]
+        kv_kernel, kv_bias = att["key_value"]["kernel"], att["key_value"]["bias"]
+        k = m_in @ kv_kernel[:, :dim] + kv_bias[:dim]
+        v = m_in @ kv_kernel[:, dim:] + kv_bias[dim:]
         heads_out = np.zeros((S.shape[1], dim))
         weights_sum = np.zeros((S.shape[1], memory.shape[0]))
         for h in range(heads):
@@ -145,7 +146,7 @@ def reference(params, state, S, V, X, mask, *, train=False):
                 probs = e / e.sum()
                 weights_sum[i] += probs / heads
                 heads_out[i, cols] = probs @ v[:, cols]
-        attended = heads_out @ att["out_kernel"] + att["out_bias"]
+        attended = heads_out @ att["out"]["kernel"] + att["out"]["bias"]
         if not any(mem_valid):
             attended = np.zeros_like(attended)
         m = _ref_layer_norm(attended, w["m_norm"]) if official else attended
@@ -253,7 +254,7 @@ def test_init_distributions_and_state():
     bound = 1 / math.sqrt(768)  # torch Conv1d default: U(+-1/sqrt(fan_in))
     conv1 = np.asarray(w["phi"]["conv1"]["kernel"])
     assert conv1.max() <= bound and conv1.min() >= -bound and conv1.max() > 0.9 * bound
-    assert np.all(np.asarray(w["attention"]["in_bias"]) == 0.0)
+    assert np.all(np.asarray(w["attention"]["key_value"]["bias"]) == 0.0)
     assert np.all(np.asarray(state["phi"]["bn1"]["var"]) == 1.0)
     assert int(state["phi"]["bn3"]["count"]) == 0
 
@@ -518,7 +519,7 @@ def test_gradients_finite_including_a_sample_without_priors(small):
     (grads, grad_s), aux = grad_fn(params, jnp.asarray(S))
     leaves = jax.tree_util.tree_leaves(grads) + [grad_s]
     assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
-    assert float(jnp.max(jnp.abs(grads["attention"]["in_kernel"]))) > 0.0
+    assert float(jnp.max(jnp.abs(grads["attention"]["key_value"]["kernel"]))) > 0.0
     assert float(jnp.max(jnp.abs(grads["phi"]["conv1"]["kernel"]))) > 0.0
     assert float(jnp.max(jnp.abs(grads["persistent"]))) > 0.0
 
