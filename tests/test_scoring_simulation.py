@@ -199,6 +199,33 @@ def test_velocity_profile_fit_matches_a_direct_least_squares() -> None:
     np.testing.assert_allclose(velocity[0, 1:-1], 5.0 + 0.8 * (t[1:-2] + 0.05), atol=0.02)
 
 
+def test_curvature_profile_fit_matches_a_direct_least_squares() -> None:
+    # A slowing, tightening turn: curvature and speed both vary along the reference.
+    t = np.arange(41) * 0.1
+    station = 6.0 * t - 0.5 * t**2
+    heading = 0.02 * station + 0.004 * station**2
+    step = np.diff(station)
+    x = np.concatenate([[0.0], np.cumsum(step * np.cos(heading[:-1]))])
+    y = np.concatenate([[0.0], np.cumsum(step * np.sin(heading[:-1]))])
+    poses = np.stack([x, y, heading], -1)[None]
+    velocity, curvature = fit_profiles(poses, CONFIG)
+    # Independent solve: unknowns [kappa_0, kappa rates], heading step_k = v_k kappa_k dt.
+    n, dt = 40, 0.1
+    design = np.zeros((n, n))
+    for k in range(n):
+        design[k, 0] = velocity[0, k] * dt
+        design[k, 1 : k + 1] = velocity[0, k] * dt**2
+    weights = np.sqrt(np.r_[1e-10, np.full(n - 1, 1e-2)])
+    solution = np.linalg.lstsq(
+        np.vstack([design, np.diag(weights)]), np.concatenate([np.diff(heading), np.zeros(n)]),
+        rcond=None)[0]
+    expected = solution[0] + np.concatenate([[0.0], np.cumsum(solution[1:] * dt)])
+    np.testing.assert_allclose(curvature[0], expected, atol=1e-8)
+    # and close to the true curvature d(heading)/d(station) = 0.02 + 0.008 s (mid-step).
+    middle = 0.5 * (station[:-1] + station[1:])
+    np.testing.assert_allclose(curvature[0, 5:-5], 0.02 + 0.008 * middle[5:-5], atol=4e-3)
+
+
 def test_savgol_operator_is_scipy_exactly() -> None:
     signal = np.random.default_rng(1).normal(size=(2, 55))
     for window, order, deriv in [(55, 2, 0), (8, 2, 0), (15, 2, 1), (5, 3, 2)]:

@@ -7,7 +7,7 @@ boundary is outside), as shapely's ``within``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from time import process_time
 
 import numpy as np
@@ -412,6 +412,10 @@ class RowMetrics:
     def multiplier(self) -> np.ndarray:
         """NC x DAC x DDC x TLC (B,)."""
         return self.nc * self.dac * self.ddc * self.tlc
+
+    def rows(self, index: slice) -> RowMetrics:
+        """The metrics of the rows selected by ``index``."""
+        return RowMetrics(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 
 def evaluate_rows(

@@ -191,12 +191,17 @@ def _finish(
     previous_states: np.ndarray | None,
     config: ScoringConfig,
     timings: dict[str, float] | None,
+    rows: RowMetrics | None = None,
 ) -> TokenScore:
-    """Score the simulated agent (41, 11) against the prepared reference and human."""
-    rows = evaluate_rows(
-        agent_states[None], prepared.context, prepared.tracks, prepared.red, prepared.history,
-        config, timings,
-    )
+    """Score the simulated agent (41, 11) against the prepared reference and human.
+
+    ``rows``: the agent's sub-metrics when already evaluated (one row), else None.
+    """
+    if rows is None:
+        rows = evaluate_rows(
+            agent_states[None], prepared.context, prepared.tracks, prepared.red,
+            prepared.history, config, timings,
+        )
     clock = process_time()
     reference = prepared.rows
     pair = ego_progress(
@@ -331,15 +336,18 @@ def _score_chunk(
         slot = slots[index]
         try:
             ready = prepared[index]
+            agent_rows = None
             if ready is None:
-                ready = _prepared_from(
+                # The agent is scored in the same call as the reference and the human.
+                ready, agent_rows = _prepared_from(
                     setup, proposals[index], long_states[slot["proposals"]],
-                    short_states[slot["human"]], config, timings,
+                    short_states[slot["human"]], config, timings, short_states[slot["agent"]],
                 )
             poses, previous = agents[index]
             previous_states = short_states[slot["previous"]] if "previous" in slot else None
             results[index] = _finish(
-                ready, poses, short_states[slot["agent"]], previous_states, config, timings
+                ready, poses, short_states[slot["agent"]], previous_states, config, timings,
+                agent_rows,
             )
         except TOKEN_ERRORS as error:
             results[index] = _invalid(setup.scene, error)
@@ -353,17 +361,25 @@ def _prepared_from(
     human_states: np.ndarray,
     config: ScoringConfig,
     timings: dict[str, float] | None,
-) -> PreparedToken:
+    agent_states: np.ndarray | None = None,
+) -> tuple[PreparedToken, RowMetrics | None]:
+    """Select PDM-Closed's proposal and score it with the human log (and ``agent_states``
+    (41, 11) when given, in the same call: rows are independent). Returns the prepared
+    token and the agent's metrics (None without ``agent_states``)."""
     chosen = select_proposal(
         proposals, proposal_states, setup.history, setup.context, config, timings
     )
     # The reference row is the selected proposal's simulated first 4 s.
     reference_states = chosen.states[chosen.best, : config.num_steps]
+    stacked = [reference_states, human_states]
+    if agent_states is not None:
+        stacked.append(agent_states)
     rows = evaluate_rows(
-        np.stack([reference_states, human_states]), setup.context, setup.tracks, setup.red,
+        np.stack(stacked), setup.context, setup.tracks, setup.red,
         setup.history, config, timings, "human_reference_",
     )
-    return PreparedToken(
+    agent_rows = rows.rows(slice(2, 3)) if agent_states is not None else None
+    prepared = PreparedToken(
         scene=setup.scene,
         context=setup.context,
         tracks=setup.tracks,
@@ -373,8 +389,9 @@ def _prepared_from(
         history=setup.history,
         reference=chosen,
         reference_states=reference_states,
-        rows=rows,
+        rows=rows.rows(slice(0, 2)),
     )
+    return prepared, agent_rows
 
 
 def prepare_token(scene: Scene, config: ScoringConfig = DEFAULT_CONFIG) -> PreparedToken:
@@ -397,7 +414,7 @@ def prepare_token(scene: Scene, config: ScoringConfig = DEFAULT_CONFIG) -> Prepa
     human = _reference_poses(setup.start, np.asarray(scene.human_poses, np.float64), config)
     starts = np.concatenate([np.broadcast_to(setup.start, (count, NUM_STATE)), setup.start[None]])
     long_states, human_states = simulate(starts, [proposals.poses, human[None]], config)
-    return _prepared_from(setup, proposals, long_states, human_states[0], config, None)
+    return _prepared_from(setup, proposals, long_states, human_states[0], config, None)[0]
 
 
 def score_token(

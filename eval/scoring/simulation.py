@@ -156,6 +156,15 @@ def _velocity_fit_matrix(num: int, dt: float, jerk_penalty: float) -> np.ndarray
     return np.linalg.pinv(design.T @ design + jerk_penalty * difference.T @ difference) @ design.T
 
 
+@lru_cache(maxsize=8)
+def _curvature_fit_structure(num: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """c (num,), c_j c_k (num, num) and max(j, k) (num, num) of the curvature fit."""
+    c = np.full(num, dt**2)
+    c[0] = dt
+    index = np.arange(num)
+    return c, np.outer(c, c), np.maximum.outer(index, index)
+
+
 def fit_profiles(poses: np.ndarray, config: ScoringConfig) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and curvature profiles of reference poses by regularised least squares.
 
@@ -178,16 +187,17 @@ def fit_profiles(poses: np.ndarray, config: ScoringConfig) -> tuple[np.ndarray, 
     )
 
     heading_step = wrap_angle(np.diff(poses[..., 2], axis=1))
-    design = np.broadcast_to(np.tri(num, dtype=np.float64), (len(poses), num, num)).copy()
-    design[:, :, 0] = velocity * dt
-    design[:, :, 1:] *= (velocity * dt**2)[:, :, None]
+    # The design matrix is diag(v) T with T[i, 0] = dt, T[i, j] = dt^2 for 1 <= j <= i, so
+    # the normal equations need only suffix sums: (A^T A)[j, k] = c_j c_k sum_{i >= max(j, k)}
+    # v_i^2 and (A^T y)_j = c_j sum_{i >= j} v_i y_i, with c = (dt, dt^2, ..., dt^2).
+    c, scale, later = _curvature_fit_structure(num, dt)
+    suffix_v2 = np.cumsum((velocity**2)[:, ::-1], axis=1)[:, ::-1]
+    suffix_vy = np.cumsum((velocity * heading_step)[:, ::-1], axis=1)[:, ::-1]
     penalty = config.curvature_rate_penalty * np.eye(num)
     penalty[0, 0] = config.initial_curvature_penalty
-    transposed = design.transpose(0, 2, 1)
+    normal = scale * suffix_v2[:, later] + penalty
     # The regularised normal matrix is symmetric positive definite: solve == pinv here.
-    coefficients = np.linalg.solve(
-        transposed @ design + penalty, (transposed @ heading_step[:, :, None])
-    )[:, :, 0]
+    coefficients = np.linalg.solve(normal, (c * suffix_vy)[:, :, None])[:, :, 0]
     curvature = coefficients[:, :1] + np.concatenate(
         [np.zeros((len(poses), 1)), np.cumsum(coefficients[:, 1:] * dt, axis=1)], axis=1
     )
