@@ -450,55 +450,47 @@ def _replace_directory(staging: pathlib.Path, target: pathlib.Path) -> None:
 def _build_into(target: pathlib.Path, layout: dict[str, np.ndarray], captures: np.ndarray,
                 manifest: dict[str, Any], encode: Encoder, render: Renderer, batch_size: int,
                 overwrite: bool, progress: bool) -> MemoryBank:
-    """Resumable build: batches go into ``.<name>.partial/``, recorded in ``progress.json``."""
+    """Resumable build: each finished batch is a file ``.<name>.partial/batch_<k>.npy``,
+    written under a temporary name and renamed, so a file that exists is complete."""
     if target.exists() and not overwrite:
         raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
     if len(captures) == 0:
         raise ValueError("the lane graph has no lanes: nothing to put in a bank")
     partial = target.with_name(f".{target.name}.partial")
-    key = hashlib.sha256(json.dumps({k: v for k, v in manifest.items()}, sort_keys=True,
-                                    default=str).encode()
-                         + layout["node_xy"].tobytes()).hexdigest()
-    state_path = partial / "progress.json"
-    state = json.loads(state_path.read_text()) if state_path.is_file() else None
-    if state is None or state.get("key") != key:
+    key = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()
+                         + layout["node_xy"].tobytes()
+                         + str(batch_size).encode()).hexdigest()
+    key_path = partial / "build_key.txt"
+    if not (key_path.is_file() and key_path.read_text() == key):
+        # Another build's leftovers (other network, options or batch size): start afresh.
         if partial.exists():
             shutil.rmtree(partial)
         partial.mkdir(parents=True)
-        state = {"key": key, "done": 0, "dim": None}
-    raw_path = partial / "captures.f32.npy"
-    batches = range(0, len(captures), batch_size)
-    with tqdm(total=len(batches), initial=state["done"], desc="memory bank", unit="batch",
+        key_path.write_text(key)
+    starts = range(0, len(captures), batch_size)
+    chunks = [partial / f"batch_{number:07d}.npy" for number in range(len(starts))]
+    done = sum(chunk.is_file() for chunk in chunks)
+    with tqdm(total=len(chunks), initial=done, desc="memory bank", unit="batch",
               disable=not progress) as bar:
-        for number, start in enumerate(batches):
-            if number < state["done"]:
+        for start, chunk in zip(starts, chunks, strict=True):
+            if chunk.is_file():
                 continue
             values = _encode_batch(encode, render, layout["capture_pose"],
                                    captures[start:start + batch_size])
-            if state["dim"] is None:
-                state["dim"] = int(values.shape[1])
-                np.lib.format.open_memmap(raw_path, mode="w+", dtype=np.float32,
-                                          shape=(len(captures), state["dim"])).flush()
-            elif values.shape[1] != state["dim"]:
-                raise ValueError(f"encode changed its output dim from {state['dim']} to "
-                                 f"{values.shape[1]}")
-            raw = np.load(raw_path, mmap_mode="r+", allow_pickle=False)
-            raw[start:start + len(values)] = values
-            raw.flush()
-            del raw
-            state["done"] = number + 1
-            # Write-then-rename so an interrupted update never leaves a half-written state.
-            tmp = state_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(state))
-            os.replace(tmp, state_path)
+            temporary = chunk.with_suffix(".tmp.npy")
+            np.save(temporary, values, allow_pickle=False)
+            os.replace(temporary, chunk)
             bar.update(1)
-    raw = np.load(raw_path, mmap_mode="r", allow_pickle=False)
-    manifest["encoder"]["dim"] = state["dim"]
-    full = np.asarray(raw[np.searchsorted(captures, layout["node_capture"])], np.float32)
+    parts = [np.load(chunk, allow_pickle=False) for chunk in chunks]
+    dims = sorted({part.shape[1] for part in parts})
+    if len(dims) != 1:
+        raise ValueError(f"encode returned embeddings of different sizes across batches: {dims}")
+    values = np.concatenate(parts)
+    manifest["encoder"]["dim"] = int(values.shape[1])
+    full = values[np.searchsorted(captures, layout["node_capture"])]
     embeddings, scale = quantize(full, manifest["dtype"])
     bank = MemoryBank(embeddings=embeddings, embedding_scale=scale, manifest=manifest,
                       **{k: layout[k] for k in _NODE_ARRAYS if k != "embeddings"})
-    del raw
     bank.save(target, overwrite=True)
     shutil.rmtree(partial)
     return MemoryBank.load(target, verify="fast")

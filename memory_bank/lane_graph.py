@@ -116,30 +116,47 @@ def wrap_angle(angle: np.ndarray) -> np.ndarray:
     return np.where(wrapped == -np.pi, np.pi, wrapped)
 
 
-def resample_polyline(points: np.ndarray, max_spacing: float = MAX_VERTEX_SPACING) -> np.ndarray:
-    """Insert vertices so consecutive ones are at most ``max_spacing`` apart.
+def resample_polylines(polylines: Sequence[np.ndarray],
+                       max_spacing: float = MAX_VERTEX_SPACING) -> tuple[np.ndarray, np.ndarray]:
+    """Insert vertices so consecutive ones of each polyline are at most ``max_spacing`` apart.
 
-    Original vertices are kept; repeated consecutive vertices are dropped.
+    Original vertices are kept; repeated consecutive vertices are dropped. All polylines
+    are processed together (one pass of array code, no loop per lane).
 
     Args:
-      points: float64 [k, 2], polyline vertices (m), k >= 1.
+      polylines: L arrays float [k_i, 2] (m), each with k_i >= 1.
     Returns:
-      float64 [k', 2] with k' >= 1.
+      (float64 [V, 2] vertices of all polylines end to end, int64 [L] vertices per polyline).
     """
-    points = np.asarray(points, np.float64).reshape(-1, 2)
-    if len(points) == 0:
+    parts = [np.asarray(p, np.float64).reshape(-1, 2) for p in polylines]
+    sizes = np.array([len(p) for p in parts], np.int64)
+    if np.any(sizes == 0):
         raise ValueError("a lane centerline needs at least one vertex")
-    keep = np.r_[True, np.any(np.diff(points, axis=0) != 0, axis=1)]
-    points = points[keep]
-    if len(points) == 1:
-        return points
-    seg = np.diff(points, axis=0)
-    pieces = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / max_spacing - 1e-9))
+    if len(parts) == 0:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    points = np.concatenate(parts)
+    owner = np.repeat(np.arange(len(parts)), sizes)
+    repeat = np.zeros(len(points), bool)
+    repeat[1:] = (owner[1:] == owner[:-1]) & np.all(points[1:] == points[:-1], axis=1)
+    points, owner = points[~repeat], owner[~repeat]
+    last = np.ones(len(points), bool)
+    last[:-1] = owner[1:] != owner[:-1]
+    step = np.zeros_like(points)
+    step[:-1] = points[1:] - points[:-1]
+    step[last] = 0.0
+    length = np.hypot(step[:, 0], step[:, 1])
+    pieces = np.where(last, 1, np.maximum(1, np.ceil(length / max_spacing - 1e-9)))
     pieces = pieces.astype(np.int64)
-    start = np.repeat(points[:-1], pieces, axis=0)
-    step = np.repeat(seg / pieces[:, None], pieces, axis=0)
     k = np.arange(pieces.sum()) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-    return np.vstack([start + step * k[:, None], points[-1:]])
+    vertices = np.repeat(points, pieces, axis=0) \
+        + np.repeat(step / pieces[:, None], pieces, axis=0) * k[:, None]
+    counts = np.bincount(np.repeat(owner, pieces), minlength=len(parts)).astype(np.int64)
+    return vertices, counts
+
+
+def resample_polyline(points: np.ndarray, max_spacing: float = MAX_VERTEX_SPACING) -> np.ndarray:
+    """One polyline float [k, 2] (k >= 1) resampled as :func:`resample_polylines` does."""
+    return resample_polylines([points], max_spacing)[0]
 
 
 def _csr(lists: Sequence[Sequence[int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -262,11 +279,9 @@ class LaneGraph:
                 raise ValueError(f"{name} has shape {array.shape}, expected ({count},)")
             return array
 
-        dense = [resample_polyline(p, max_spacing) for p in polylines]
-        lengths = np.array([len(p) for p in dense], np.int64)
+        vertices, lengths = resample_polylines(polylines, max_spacing)
         vertex_offsets = np.zeros(count + 1, np.int64)
         np.cumsum(lengths, out=vertex_offsets[1:])
-        vertices = np.concatenate(dense) if dense else np.zeros((0, 2))
         vertex_lane = np.repeat(np.arange(count, dtype=np.int64), lengths)
         seg = np.diff(vertices, axis=0)
         seg_len = np.hypot(seg[:, 0], seg[:, 1])

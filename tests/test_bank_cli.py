@@ -109,3 +109,19 @@ def test_plugin_errors():
         load_factory("memory_bank.plugins:nothing")
     with pytest.raises(ValueError, match="unknown encoder"):
         make_encoder("siglip")
+
+
+def test_readme_python_example_runs(tmp_path):
+    """The README's memory-bank Python example, on a Berlin bank built here."""
+    import pathlib
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Memory bank and retrieval", 1)[1].split("\n## ", 1)[0]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    folder = tmp_path / "berlin"
+    assert main(["build", "--out", str(folder), "--quiet", "--dim", "8"]) == 0
+    scope: dict = {}
+    exec(code.replace("data/banks/berlin", str(folder)), scope)  # noqa: S102 - our README
+    assert scope["priors"].mask.sum() == 20
+    assert scope["batch"].embeddings.shape == (8, 20, 8)
+    assert scope["noisy"].mask.shape == (8, 20)

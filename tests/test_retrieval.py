@@ -234,11 +234,17 @@ def reference_nodes(graph, bank, boxes, x, y, yaw, command, slots=20, bin_size=5
         if x < xmin - reach or x > xmax + reach or y < ymin - reach or y > ymax + reach:
             continue
         points = graph.centerline(lane)
-        ends = np.vstack([points[1:], points[-1:]]) if len(points) > 1 else points
-        near = min(_segment_distance((x, y), p, q) for p, q in zip(points, ends, strict=True))
+        if len(points) == 1:
+            near = math.hypot(*(points[0] - (x, y)))
+        else:
+            a, b = points[:-1], points[1:]
+            ab = b - a
+            t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1])
+                        / np.maximum((ab * ab).sum(axis=1), 1e-300), 0.0, 1.0)
+            near = np.hypot(a[:, 0] + t * ab[:, 0] - x, a[:, 1] + t * ab[:, 1] - y).min()
         if near > radius + graph.width[lane] / 2:
             continue
-        distances = [math.hypot(px - x, py - y) for px, py in points]
+        distances = np.hypot(points[:, 0] - x, points[:, 1] - y)
         k = int(np.argmin(distances))
         heading = graph.vertex_heading[graph.vertex_offsets[lane] + k]
         diff = (heading - yaw + math.pi) % (2 * math.pi) - math.pi
@@ -306,14 +312,6 @@ def reference_nodes(graph, bank, boxes, x, y, yaw, command, slots=20, bin_size=5
                 out[slot] = node
             previous = (px, py)
     return out, path
-
-
-def _segment_distance(point, a, b):
-    (px, py), (ax, ay), (bx, by) = point, a, b
-    dx, dy = bx - ax, by - ay
-    length2 = dx * dx + dy * dy
-    t = 0.0 if length2 == 0 else max(0.0, min(1.0, ((px - ax) * dx + (py - ay) * dy) / length2))
-    return math.hypot(px - ax - t * dx, py - ay - t * dy)
 
 
 @pytest.fixture(scope="module")
