@@ -4,7 +4,7 @@ Prints, for Q=65 (batch 1, 16, 64) and Q=1025 (batch 1), N=20, default Config: c
 time, median and p90 latency of the jitted eval-mode apply, achieved GFLOP/s and its
 fraction of a float32 2048^3 matmul measured in the same process, and the same
 computation in PyTorch (an independent torch implementation of the module, eval mode,
-no grad) as a ratio. Run: `.venv/bin/python bench/module.py [--rounds 15 --calls 8]`.
+no grad) as a ratio. Run: `.venv/bin/python bench/module.py [--rounds 15 --calls 8] [--threads 1]`.
 """
 
 from __future__ import annotations
@@ -17,13 +17,32 @@ import sys
 import time
 from pathlib import Path
 
-import flax
-import jax
-import numpy as np
-import torch
 
-import prioreye_jax as pe
-from prioreye_jax.convert import to_torch_state_dict
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=15, help="interleaved rounds per case")
+    parser.add_argument("--calls", type=int, default=8, help="module calls per round")
+    parser.add_argument(
+        "--threads", type=int, default=0,
+        help="1: single-threaded XLA and torch (steadier on a loaded machine); 0: defaults",
+    )  # fmt: skip
+    return parser.parse_args()
+
+
+ARGS = parse_args()
+if ARGS.threads == 1:  # must be set before XLA starts
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    )
+
+import flax  # noqa: E402
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import prioreye_jax as pe  # noqa: E402
+from prioreye_jax.convert import to_torch_state_dict  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_convert_reference import TorchMemoryModule  # noqa: E402
@@ -95,10 +114,9 @@ def p90(values: list[float]) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--rounds", type=int, default=15, help="interleaved rounds per case")
-    parser.add_argument("--calls", type=int, default=8, help="module calls per round")
-    args = parser.parse_args()
+    args = ARGS
+    if args.threads == 1:
+        torch.set_num_threads(1)
 
     config = pe.Config()
     params, state = pe.init(jax.random.key(0), config)
@@ -112,7 +130,8 @@ def main() -> None:
     print(
         f"CPU: {cpu_name()}, {os.cpu_count()} cores; jax {jax.__version__} "
         f"({jax.devices()[0].platform}), flax {flax.__version__}, torch {torch.__version__} "
-        f"({torch.get_num_threads()} threads), numpy {np.__version__}"
+        f"({torch.get_num_threads()} threads), numpy {np.__version__}; XLA "
+        f"{'single-threaded' if args.threads == 1 else 'default threads'}"
     )
     print(f"config: D={config.dim} Dm={config.prior_dim} K={config.num_persistent} "
           f"heads={config.num_heads} N={SLOTS}, float32, eval mode")  # fmt: skip
