@@ -125,7 +125,7 @@ def main() -> None:
     }
     rates: dict[str, list[float]] = {name: [] for name in modes}
     wall_rates: dict[str, list[float]] = {name: [] for name in modes}
-    stage_totals: dict[str, float] = {}
+    stage_totals: dict[str, dict[str, float]] = {name: {} for name in modes}
     for _ in range(args.repeats):
         for name, run in modes.items():
             timings: dict[str, float] = {}
@@ -138,9 +138,9 @@ def main() -> None:
                 raise SystemExit(f"benchmark token failed: {bad[0]}")
             rates[name].append(len(tokens) / cpu)
             wall_rates[name].append(len(tokens) / wall)
-            if name == "full, token by token":
-                for stage, value in timings.items():  # CPU seconds per stage
-                    stage_totals[stage] = stage_totals.get(stage, 0.0) + value
+            totals = stage_totals[name]
+            for stage, value in timings.items():  # CPU seconds per stage
+                totals[stage] = totals.get(stage, 0.0) + value
     gflops = matmul_gflops()
 
     print(f"EPDMS scorer, {len(tokens)} tokens x {args.repeats} runs per mode, 1 thread")
@@ -149,8 +149,9 @@ def main() -> None:
           f"load avg {os.getloadavg()[0]:.1f}, fp32 matmul 512^3 {gflops:.0f} GFLOP/s")
     print(f"scene: {scene0.objects.num_objects} objects, {polygons} map polygons, "
           f"1 red-light polygon, 15 PDM-Closed proposals + 3 simulated plans")
-    total = sum(stage_totals.values())
-    print(f"{'stage':<14}{'cpu ms/token':>13}{'share':>8}")
+    columns = ["full, token by token", "full, batched x32"]
+    totals = {name: sum(stage_totals[name].values()) for name in columns}
+    print(f"{'stage':<14}{'token by token ms':>18}{'share':>7}{'batched x32 ms':>16}{'share':>7}")
     metrics = ["map_areas", "nc", "dac_ddc", "tlc", "ep", "ttc", "lk", "hc"]
 
     def both(name: str) -> list[str]:  # agent row + (PDM-Closed choice, human) rows
@@ -173,11 +174,16 @@ def main() -> None:
     }
     per_token = len(tokens) * args.repeats
     for label, names in groups.items():
-        value = sum(stage_totals.get(n, 0.0) for n in names)
-        print(f"{label:<14}{1e3 * value / per_token:>13.2f}{100 * value / total:>7.1f}%")
-    print("(stages of the full score, token by token. ref:* = PDM-Closed: building its 15"
-          " proposals, and scoring them; the metric rows score the agent, PDM-Closed's choice"
-          " and the human log; simulation runs all 18 plans of a token in one batch)")
+        cells = []
+        for name in columns:
+            value = sum(stage_totals[name].get(n, 0.0) for n in names)
+            cells.append(f"{1e3 * value / per_token:>{18 if not cells else 16}.2f}"
+                         f"{100 * value / totals[name]:>6.1f}%")
+        print(f"{label:<14}{''.join(cells)}")
+    print("(CPU ms per token in each stage of the full score. ref:* = PDM-Closed: building"
+          " its 15 proposals, and scoring them; the metric rows score the agent, PDM-Closed's"
+          " choice and the human log; simulation runs all plans of a token (token by token)"
+          " or of 32 tokens (batched) in one loop)")
     print(f"{'mode':<24}{'tokens/s/core':>14}{'ms/token':>10}{'wall tok/s':>12}"
           f"{'vs target':>11}")
     for name in modes:

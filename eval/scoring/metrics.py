@@ -135,6 +135,23 @@ def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> Eg
     which = np.tile(np.arange(6), len(pair_box))
     polygon_index = np.repeat(pair_polygon, 6)
     xy = points[box_index, which]
+    # Only the tests a flag below reads: corners against every polygon, the centre against
+    # on-route lanes and intersections, the rear axle against intersections; and only
+    # points inside the polygon's bounds (a point outside them is never strictly inside).
+    polygon_bounds = bounds[polygon_index]
+    needed = (
+        (which < 4)
+        | ((which == CENTER) & (context.on_route | context.is_intersection)[polygon_index])
+        | ((which == 5) & context.is_intersection[polygon_index])
+    ) & (
+        (xy[:, 0] >= polygon_bounds[:, 0])
+        & (xy[:, 0] <= polygon_bounds[:, 2])
+        & (xy[:, 1] >= polygon_bounds[:, 1])
+        & (xy[:, 1] <= polygon_bounds[:, 3])
+    )
+    box_index, which, polygon_index, xy = (
+        box_index[needed], which[needed], polygon_index[needed], xy[needed]
+    )
     inside = shapely.contains_xy(context.polygons[polygon_index], xy[:, 0], xy[:, 1])
     box_index, which, polygon_index = box_index[inside], which[inside], polygon_index[inside]
     num_polygons = len(context.is_lane)
@@ -384,15 +401,13 @@ def lane_keeping(coords: np.ndarray, context: MapContext, areas: EgoAreas,
     distance = shapely.distance(context.centerline, shapely.points(centre))
     exceeds = distance > config.lane_keeping_deviation_limit
     required = int(np.ceil(config.lane_keeping_horizon_window / config.dt - 1e-9))
-    scores = np.ones(len(coords))
-    for row in range(len(coords)):
-        run = 0
-        for step in np.nonzero(~areas.centre_in_intersection[row])[0]:
-            run = run + 1 if exceeds[row, step] else 0
-            if run >= required:
-                scores[row] = 0.0
-                break
-    return scores
+    # Run length of off-centre steps: steps outside intersections count (exceeding) or
+    # reset it (not exceeding); steps inside carry it unchanged.
+    outside = ~areas.centre_in_intersection
+    counted = np.cumsum(outside & exceeds, axis=1)
+    at_reset = np.maximum.accumulate(np.where(outside & ~exceeds, counted, 0), axis=1)
+    run = counted - at_reset
+    return np.where((run >= required).any(axis=1), 0.0, 1.0)
 
 
 @dataclass(frozen=True)
