@@ -12,7 +12,7 @@ from eval.scoring import ObjectKind, RedLights, score_token
 from eval.scoring import synthetic as syn
 from eval.scoring.config import ScoringConfig
 from eval.scoring.inputs import Scene
-from eval.scoring.metrics import ego_areas, lane_keeping, prepare_map
+from eval.scoring.metrics import EgoAreas, ego_areas, lane_keeping, prepare_map
 from eval.scoring.score import epdms, pdm_closed_plan
 from eval.scoring.simulation import State
 
@@ -297,3 +297,30 @@ def test_driving_against_traffic_inside_a_junction_is_not_counted() -> None:
     assert score_token(scene, plan).agent.ddc == 1.0
     counting = ScoringConfig(driving_direction_skip_intersections=False)
     assert score_token(scene, plan, config=counting).agent.ddc == 0.0
+
+
+def test_lane_keeping_equals_a_step_by_step_count_on_random_patterns() -> None:
+    scene = syn.scene()
+    context = prepare_map(scene)
+    rng = np.random.default_rng(5)
+    rows, steps = 64, 41
+    # Runs of off-centre steps and of junction steps of random lengths.
+    off = np.repeat(rng.random((rows, 6)) < 0.6, 7, axis=1)[:, :steps] ^ (
+        rng.random((rows, steps)) < 0.05)
+    junction = np.repeat(rng.random((rows, 14)) < 0.3, 3, axis=1)[:, :steps]
+    x = np.linspace(0.0, 40.0, steps)
+    coords = np.concatenate([_centre_track(np.where(o, 0.8, 0.0), x) for o in off])
+    flags = np.zeros((rows, steps), dtype=bool)
+    areas = EgoAreas(multiple_lanes=flags, non_drivable=flags, oncoming=flags,
+                     centre_in_intersection=junction, rear_axle_in_intersection=flags)
+    expected = np.ones(rows)
+    for row in range(rows):  # the rule as written: junction steps neither count nor reset
+        run = 0
+        for step in range(steps):
+            if junction[row, step]:
+                continue
+            run = run + 1 if off[row, step] else 0
+            if run >= 20:
+                expected[row] = 0.0
+    np.testing.assert_array_equal(lane_keeping(coords, context, areas, CONFIG), expected)
+    assert 0 < expected.sum() < rows  # both outcomes occur
