@@ -558,6 +558,11 @@ def apply(
 ) -> tuple[Array, Tree, dict[str, Array]]:
     """Run the memory augmentation module.
 
+    Inputs are checked here (a ValueError names the shapes that do not fit); the work runs
+    in a program compiled once per (config, shapes, train) and inlined into a caller's
+    `jax.jit`. With C only (use_persistent=False) and no valid slot the attended state S~
+    is exactly zero.
+
     Args:
         params: from `init` or `convert.from_torch_state_dict` (carries the Config).
         state: BatchNorm running statistics (from `init`; `{}` when phi has no BatchNorm).
