@@ -177,10 +177,19 @@ class Scene:
     human_filter: bool = True
 
 
+# shapely.GeometryType.POLYGON and MULTIPOLYGON.
+_POLYGON_TYPE_IDS = (int(shapely.GeometryType.POLYGON), int(shapely.GeometryType.MULTIPOLYGON))
+
+
 def _polygons(name: str, value: object) -> None:
     array = np.asarray(value, dtype=object)
     if array.ndim != 1:
         raise ValueError(f"{name} must be a 1-D array of shapely Polygons, got shape {array.shape}")
+    try:  # one vectorised check; the loop below only runs to name the first bad entry
+        if np.all(np.isin(shapely.get_type_id(array), _POLYGON_TYPE_IDS)):
+            return
+    except TypeError:
+        pass
     for index, geometry in enumerate(array):
         if not isinstance(geometry, BaseGeometry) or geometry.geom_type not in (
             "Polygon",

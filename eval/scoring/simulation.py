@@ -231,13 +231,38 @@ def _horizon_sums(horizon: int) -> tuple[np.ndarray, tuple[float, ...]]:
     return weights, sums
 
 
+@lru_cache(maxsize=8)
+def _lateral_coefficients(
+    horizon: int, dt: float, wheel_base: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Constant coefficients of the closed-form lateral LQR on the monomials
+    m = (v, ad, v^2, v ad, ad^2) (ad = alpha dt; see ``_track``).
+
+    Returns:
+        (4, 5) rows giving sum_a, dt sum_k k b_k (heading gain), sum_k a_k sum_{j<k} b_j
+        and dt sum_k a_k sum_{j<k} j b_j (lateral gain); and (5,) factors turning the
+        curvature dots (k_one, k_j, k_n, k_mjn, k_jm) into the coefficients of sum_c
+        (on v, ad) and sum_k a_k sum_{j<k} c_j (on v^2, v ad, ad^2).
+    """
+    _, (s1, s2, half_1, half_2, t1, t12, t2) = _horizon_sums(horizon)
+    scale = dt**2 / wheel_base
+    sums = np.array([
+        [dt * horizon, dt * s1, 0.0, 0.0, 0.0],  # sum_a
+        [dt * dt / wheel_base * s1, dt * dt / wheel_base * s2, 0.0, 0.0, 0.0],  # gain_heading
+        [0.0, 0.0, scale * s1, scale * (half_1 + s2), scale * half_2],  # sum_a_bbefore
+        [0.0, 0.0, dt * scale * t1, dt * scale * t12, dt * scale * t2],  # gain_lateral
+    ])
+    curvature = np.array([-dt, -dt, -(dt**2), -(dt**2), -(dt**2)])
+    return sums, curvature
+
+
 def _track(
     pose: tuple[np.ndarray, np.ndarray, np.ndarray],
     speed: np.ndarray,
     steer: np.ndarray,
     target: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     reference_velocity: np.ndarray,
-    curvature_dots: tuple[np.ndarray, ...],
+    curvature_dots: tuple[np.ndarray, ...] | np.ndarray,
     config: ScoringConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One LQR step for a batch (``batch_lqr.py`` with the horizon product in closed form).
@@ -247,18 +272,16 @@ def _track(
         speed: (B,) longitudinal speed [m/s]; steer: (B,) steering angle [rad].
         target: reference x, y, cos(heading), sin(heading), heading at this step, each (B,).
         reference_velocity: (B,) profile velocity ``tracking_horizon`` steps ahead.
-        curvature_dots: five (B,) arrays, the horizon's curvature window dotted with
-            the ``_horizon_sums`` weights.
+        curvature_dots: (5, B), the horizon's curvature window dotted with the
+            ``_horizon_sums`` weights.
     Returns:
         acceleration (B,) [m/s^2] and steering-rate (B,) [rad/s] commands.
     """
     dt, horizon = config.dt, config.tracking_horizon
     wheel_base = config.vehicle.wheel_base
-    _, (s1, s2, half_1, half_2, t1, t12, t2) = _horizon_sums(horizon)
     x, y, heading = pose
     target_x, target_y, cos, sin, target_heading = target
-    dx, dy = x - target_x, y - target_y
-    lateral_error = dy * cos - dx * sin
+    lateral_error = (y - target_y) * cos - (x - target_x) * sin
     heading_error = (heading - target_heading + np.pi) % TWO_PI - np.pi
     v = speed
 
@@ -267,33 +290,27 @@ def _track(
     gain = gain_b * config.q_longitudinal / (
         gain_b * config.q_longitudinal * gain_b + config.r_longitudinal
     )
-    velocity_error = v - reference_velocity
-    alpha = np.where(
-        stop, -config.stopping_proportional_gain * velocity_error, -gain * velocity_error
-    )
+    alpha = (v - reference_velocity) * np.where(stop, -config.stopping_proportional_gain, -gain)
 
     # Lateral LQR: the horizon's product of the unipotent step matrices
     # M_k = I + a_k E01 + b_k E12 (a_k = v_k dt, b_k = a_k / L, v_k = v + alpha k dt)
-    # with heading affine terms c_k = -a_k kappa_k and input e2 dt per step, in closed form.
+    # with heading affine terms c_k = -a_k kappa_k and input e2 dt per step, in closed form:
+    # every accumulated entry is a polynomial in (v, ad) (``_lateral_coefficients``).
+    sums, curvature_factor = _lateral_coefficients(horizon, dt, wheel_base)
     ad = alpha * dt
-    vv, vad, adad = v * v, v * ad, ad * ad
-    sum_a = dt * (horizon * v + ad * s1)
-    sum_b = sum_a / wheel_base
-    sum_kb = dt / wheel_base * (v * s1 + ad * s2)
-    scale = dt**2 / wheel_base
-    sum_a_bbefore = scale * (vv * s1 + vad * (half_1 + s2) + adad * half_2)
-    sum_a_kbbefore = scale * (vv * t1 + vad * t12 + adad * t2)
-    k_one, k_j, k_n, k_mjn, k_jm = curvature_dots
-    sum_c = -dt * (v * k_one + ad * k_j)
-    sum_a_cbefore = -(dt**2) * (vv * k_n + vad * k_mjn + adad * k_jm)
+    monomials = np.array([v, ad, v * v, v * ad, ad * ad])  # (5, B)
+    sum_a, gain_heading, sum_a_bbefore, gain_lateral = sums @ monomials
+    terms = (curvature_factor[:, None] * np.asarray(curvature_dots)) * monomials
+    sum_c = terms[0] + terms[1]
+    sum_a_cbefore = terms[2] + terms[3] + terms[4]
 
     error_lateral = lateral_error + heading_error * sum_a + steer * sum_a_bbefore + sum_a_cbefore
-    error_heading = (heading_error + steer * sum_b + sum_c + np.pi) % TWO_PI - np.pi
-    gain_lateral = dt * sum_a_kbbefore
-    gain_heading = dt * sum_kb
+    error_heading = (
+        heading_error + steer * (sum_a / wheel_base) + sum_c + np.pi
+    ) % TWO_PI - np.pi
     gain_steer = horizon * dt
     q0, q1, q2 = config.q_lateral
-    numerator = gain_lateral * q0 * error_lateral + gain_heading * q1 * error_heading
+    numerator = gain_lateral * (q0 * error_lateral) + gain_heading * (q1 * error_heading)
     denominator = q0 * gain_lateral**2 + q1 * gain_heading**2 + config.r_lateral
     if q2:  # NAVSIM's weight on the steering state is 0
         numerator = numerator + gain_steer * q2 * ((steer + np.pi) % TWO_PI - np.pi)
@@ -358,9 +375,10 @@ def simulate(
     max_steer = config.max_steering_angle
     columns = np.zeros((NUM_STATE, steps, batch))
     columns[:, 0] = starts.T
-    x, y, h = (columns[i, 0].copy() for i in (State.X, State.Y, State.HEADING))
-    v, a = columns[State.VX, 0].copy(), columns[State.AX, 0].copy()
-    steer, yaw_rate = columns[State.STEER, 0].copy(), columns[State.YAW_RATE, 0].copy()
+    # State of step k as views into its column; each update writes into step k + 1's.
+    x, y, h = columns[State.X, 0], columns[State.Y, 0], columns[State.HEADING, 0]
+    v, a, steer = columns[State.VX, 0], columns[State.AX, 0], columns[State.STEER, 0]
+    tan_steer = np.tan(steer)
     for step in range(steps - 1):
         command, steer_command = _track(
             (x, y, h),
@@ -368,26 +386,27 @@ def simulate(
             steer,
             (target_x[step], target_y[step], target_cos[step], target_sin[step], heading[step]),
             reference_velocity[step],
-            tuple(dots[:, step]),
+            dots[:, step],
             config,
         )
         # Kinematic bicycle with first-order actuator lags (batch_kinematic_bicycle.py):
         # position and heading advance with the old speed and steering, then v += a dt.
-        a = a + accel_lag * (command - a)
-        steer_rate = steer_lag * steer_command
+        following = columns[:, step + 1]
+        a = np.add(a, accel_lag * (command - a), out=following[State.AX])
+        steer_rate = np.multiply(steer_lag, steer_command, out=following[State.STEER_RATE])
         travel = dt * v
-        x, y = x + travel * np.cos(h), y + travel * np.sin(h)
-        h = (h + travel * np.tan(steer) / wheel_base + np.pi) % TWO_PI - np.pi
-        v = v + dt * a
-        steer = np.clip(steer + dt * steer_rate, -max_steer, max_steer)
-        new_yaw_rate = v * np.tan(steer) / wheel_base
-        column = columns[:, step + 1]
-        column[State.X], column[State.Y], column[State.HEADING] = x, y, h
-        column[State.VX], column[State.AX], column[State.STEER] = v, a, steer
-        column[State.STEER_RATE] = steer_rate
-        column[State.YAW_RATE] = new_yaw_rate
-        column[State.YAW_ACCEL] = (new_yaw_rate - yaw_rate) / dt
-        yaw_rate = new_yaw_rate
+        x = np.add(x, travel * np.cos(h), out=following[State.X])
+        y = np.add(y, travel * np.sin(h), out=following[State.Y])
+        turned = h + travel * tan_steer / wheel_base + np.pi
+        h = np.subtract(turned % TWO_PI, np.pi, out=following[State.HEADING])
+        v = np.add(v, dt * a, out=following[State.VX])
+        steer = np.clip(steer + dt * steer_rate, -max_steer, max_steer,
+                        out=following[State.STEER])
+        tan_steer = np.tan(steer)
+    # Yaw rate v tan(steer) / L of the new states and its finite difference.
+    new_steer = np.tan(columns[State.STEER, 1:])
+    columns[State.YAW_RATE, 1:] = columns[State.VX, 1:] * new_steer / wheel_base
+    columns[State.YAW_ACCEL, 1:] = np.diff(columns[State.YAW_RATE], axis=0) / dt
     out = columns.transpose(2, 1, 0).copy()
 
     results, row = [], 0
