@@ -23,8 +23,8 @@ from train.state import (
     TrainState,
     build_model,
     compiler_options,
-    create_train_state,
     example_batch,
+    make_init,
     make_optimizer,
 )
 from train.step import eval_metrics, make_train_step, predict_step
@@ -37,6 +37,7 @@ class Experiment:
     train_step: jitted `(state, batch) -> (state, metrics)` (state replicated, batch split
       over the mesh). predict: jitted `(params, batch_stats, batch) -> (poses, aux)`.
     evaluate: jitted `(params, batch_stats, batch) -> metrics` (loss, ade, fde).
+    init: jitted `(params or None) -> TrainState` at step 0.
     """
 
     config: TrainConfig
@@ -46,10 +47,11 @@ class Experiment:
     train_step: Callable[..., Any]
     predict: Callable[..., Any]
     evaluate: Callable[..., Any]
+    init: Callable[[Any], TrainState]
 
     def abstract_state(self) -> TrainState:
         """Shapes, dtypes and (replicated) shardings of this experiment's train state."""
-        shapes = jax.eval_shape(lambda: create_train_state(self.config, self.model, self.tx))
+        shapes = jax.eval_shape(self.init, None)
         sharding = parallel.replicated(self.mesh)
         return jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes
@@ -58,8 +60,7 @@ class Experiment:
     def initial_state(self, params: Any = None) -> TrainState:
         """A fresh state (step 0), replicated over the mesh; `params` replace the initial
         ones when given (retrofit)."""
-        state = create_train_state(self.config, self.model, self.tx, params=params)
-        return parallel.replicate(state, self.mesh)
+        return parallel.replicate(self.init(params), self.mesh)
 
 
 def _optimizer(config: TrainConfig, model: LatentTransFuser) -> optax.GradientTransformation:
@@ -98,7 +99,8 @@ def _build(config_json: str, devices: tuple[jax.Device, ...]) -> Experiment:
     evaluate = jax.jit(
         functools.partial(eval_metrics, apply_fn=model.apply), compiler_options=options
     )
-    return Experiment(config, model, tx, mesh, train_step, predict, evaluate)
+    init = jax.jit(make_init(config, model, tx), compiler_options=options)
+    return Experiment(config, model, tx, mesh, train_step, predict, evaluate, init)
 
 
 def experiment(config: TrainConfig, devices: tuple[jax.Device, ...] | None = None) -> Experiment:

@@ -43,12 +43,14 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from train import config as config_lib
-    from train.trainer import train_and_evaluate
 
     try:
         config = config_lib.load_file(args.config)
         for assignment in args.set:
             config = config_lib.override(config, assignment)
+        # Imported after the config checks: JAX and the data libraries take seconds.
+        from train.trainer import train_and_evaluate
+
         result = train_and_evaluate(
             config, args.workdir, split_dir=args.split, bank_dir=args.bank,
             val_split_dir=args.val_split, stop_at_step=args.stop_at_step,

@@ -34,6 +34,20 @@ class MetricLog:
 
             self._writer = SummaryWriter(str(self.directory / "tensorboard"))
 
+    def drop_after(self, step: int) -> None:
+        """Forget CSV / JSONL rows later than `step`: a run resumed from the checkpoint of
+        `step` logs those steps again, and each step should appear once."""
+        if self.jsonl_path.is_file():
+            kept = [row for row in read_jsonl(self.jsonl_path) if row["step"] <= step]
+            self.jsonl_path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in kept))
+        if self.csv_path.is_file() and self._columns is not None:
+            with open(self.csv_path, newline="") as handle:
+                rows = [r for r in csv.DictReader(handle) if int(r["step"]) <= step]
+            with open(self.csv_path, "w", newline="") as handle:
+                writer = csv.DictWriter(handle, fieldnames=self._columns)
+                writer.writeheader()
+                writer.writerows(rows)
+
     def write(self, step: int, metrics: Mapping[str, float]) -> dict[str, float]:
         """Log scalar `metrics` at `step`; returns the row written."""
         row = {"step": int(step), **{k: float(np.asarray(v)) for k, v in metrics.items()}}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import flax.struct
@@ -111,22 +112,20 @@ def compiler_options(config: TrainConfig) -> dict[str, Any] | None:
     return {"xla_backend_optimization_level": 0} if config.fast_compile else None
 
 
-def create_train_state(
-    config: TrainConfig,
-    model: LatentTransFuser,
-    tx: optax.GradientTransformation,
-    *,
-    params: Any = None,
-) -> TrainState:
-    """A fresh train state (step 0) for `model` and optimizer `tx`; `params`, when given,
-    replace the initialised ones (retrofit)."""
+def make_init(
+    config: TrainConfig, model: LatentTransFuser, tx: optax.GradientTransformation
+) -> Callable[[Any], TrainState]:
+    """`init(params or None) -> TrainState` at step 0 for `model` and optimizer `tx`, from
+    `config.seed`; given params replace the initialised ones (retrofit). The caller jits it
+    (op-by-op initialisation compiles every op separately and is far slower)."""
     init_key, dropout_key = jax.random.split(jax.random.PRNGKey(config.seed))
     batch = example_batch(config)
 
-    def init(key: jax.Array, given: Any) -> TrainState:
+    def init(given: Any) -> TrainState:
         variables = model.init(
-            {"params": key}, batch.observation, batch.ego_status, batch.priors(), train=False
-        )
+            {"params": init_key}, batch.observation, batch.ego_status, batch.priors(),
+            train=False,
+        )  # fmt: skip
         chosen = variables["params"] if given is None else given
         return TrainState(
             step=jnp.zeros((), jnp.int32),
@@ -136,5 +135,4 @@ def create_train_state(
             key=dropout_key,
         )
 
-    # One jitted program: op-by-op initialisation compiles every op separately (slow).
-    return jax.jit(init, compiler_options=compiler_options(config))(init_key, params)
+    return init

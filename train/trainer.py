@@ -135,6 +135,7 @@ def train_and_evaluate(
         else:
             state = built.initial_state()
         start = int(jax.device_get(state.step))
+        log.drop_after(start)
         end = config.optim.total_steps
         if stop_at_step is not None:
             end = min(end, stop_at_step)

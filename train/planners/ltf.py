@@ -36,7 +36,8 @@ class ImageEncoder(nn.Module):
     def __call__(self, images: jax.Array) -> jax.Array:
         x = images.astype(jnp.float32) / 255.0 - 0.5
         for i, ch in enumerate(self.channels):
-            x = nn.Conv(ch, (3, 3), strides=(2, 2), name=f"down{i}")(x)
+            # No bias: the normalisation right after would cancel it (its gradient is 0).
+            x = nn.Conv(ch, (3, 3), strides=(2, 2), use_bias=False, name=f"down{i}")(x)
             # GroupNorm, not BatchNorm: a frozen baseline (retrofit) then has no batch
             # statistics to keep consistent, and eval equals train-mode normalisation.
             x = nn.GroupNorm(num_groups=min(8, ch), name=f"norm{i}")(x)
@@ -60,8 +61,12 @@ class ImageEncoder(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    """Pre-norm transformer decoder layer: self-attention over the queries, cross-attention
-    to the state tokens, MLP. queries [B, P, D], tokens [B, Q, D] -> [B, P, D]."""
+    """Pre-norm transformer decoder layer: cross-attention of the queries to the state
+    tokens, then an MLP. queries [B, P, D], tokens [B, Q, D] -> [B, P, D].
+
+    No self-attention: the planner has a single (trajectory) query, for which it would be
+    a fixed linear map with dead query/key weights (TransFuser's extra agent queries, which
+    make it useful there, belong to its detection head, left out here)."""
 
     heads: int
     mlp_ratio: int
@@ -71,8 +76,6 @@ class DecoderLayer(nn.Module):
     def __call__(self, queries: jax.Array, tokens: jax.Array, *, train: bool) -> jax.Array:
         width = queries.shape[-1]
         attend = dict(num_heads=self.heads, dropout_rate=self.dropout, deterministic=not train)
-        y = nn.LayerNorm(name="norm_self")(queries)
-        queries = queries + nn.MultiHeadDotProductAttention(**attend, name="self_attn")(y, y)
         y = nn.LayerNorm(name="norm_cross")(queries)
         queries = queries + nn.MultiHeadDotProductAttention(**attend, name="cross_attn")(y, tokens)
         y = nn.LayerNorm(name="norm_mlp")(queries)
