@@ -11,6 +11,7 @@ import shapely
 from eval.scoring import ObjectKind, RedLights, score_token
 from eval.scoring import synthetic as syn
 from eval.scoring.config import ScoringConfig
+from eval.scoring.geometry import ego_coords
 from eval.scoring.inputs import Scene
 from eval.scoring.metrics import EgoAreas, ego_areas, lane_keeping, prepare_map
 from eval.scoring.score import epdms, pdm_closed_plan
@@ -324,3 +325,35 @@ def test_lane_keeping_equals_a_step_by_step_count_on_random_patterns() -> None:
                 expected[row] = 0.0
     np.testing.assert_array_equal(lane_keeping(coords, context, areas, CONFIG), expected)
     assert 0 < expected.sum() < rows  # both outcomes occur
+
+
+def test_map_areas_equal_point_by_point_shapely_tests() -> None:
+    scene = syn.scene(junction=(20.0, 35.0))
+    context = prepare_map(scene)
+    rng = np.random.default_rng(11)
+    states = np.zeros((6, 41, 11))
+    states[..., 0] = rng.uniform(-5.0, 60.0, (6, 41))
+    states[..., 1] = rng.uniform(-2.5 * LANE, 2.5 * LANE, (6, 41))
+    states[..., 2] = rng.normal(0.0, 0.6, (6, 41)) + np.where(rng.random((6, 1)) < 0.3, np.pi, 0)
+    coords = ego_coords(states, CONFIG.vehicle)
+    areas = ego_areas(states, coords, context)
+    lanes = list(scene.map.lanes)
+    drivable = [*scene.map.roadblocks, *scene.map.intersections, *scene.map.carparks]
+    route = [p for p, i in zip(lanes, scene.map.lane_ids, strict=True)
+             if i in set(scene.route.lane_ids)]
+    for b in range(6):
+        for t in range(41):
+            corners = [shapely.Point(c) for c in coords[b, t, :4]]
+            centre, rear = shapely.Point(coords[b, t, 4]), shapely.Point(states[b, t, :2])
+            touched = [lane for lane in lanes if any(lane.contains(c) for c in corners)]
+            holds = any(all(lane.contains(c) for c in corners) for lane in lanes)
+            assert areas.multiple_lanes[b, t] == (len(touched) > 1 and not holds)
+            assert areas.non_drivable[b, t] == (
+                not all(any(p.contains(c) for p in drivable) for c in corners))
+            assert areas.oncoming[b, t] == (not any(p.contains(centre) for p in route))
+            assert areas.centre_in_intersection[b, t] == any(
+                p.contains(centre) for p in scene.map.intersections)
+            assert areas.rear_axle_in_intersection[b, t] == any(
+                p.contains(rear) for p in scene.map.intersections)
+    assert areas.non_drivable.any() and (~areas.non_drivable).any()
+    assert areas.multiple_lanes.any() and areas.rear_axle_in_intersection.any()

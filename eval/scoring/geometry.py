@@ -168,7 +168,7 @@ def constant_velocity_tracks(tracks: Tracks, num_steps: int, dt: float) -> Track
     )
 
 
-def _corner_min_max(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def corner_min_max(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Min and max over a last axis of 4 (explicit pairs: much faster than reductions)."""
     a, b, c, d = values[..., 0], values[..., 1], values[..., 2], values[..., 3]
     return (
@@ -187,8 +187,8 @@ def quads_intersect(first: np.ndarray, second: np.ndarray) -> np.ndarray:
         [first[:, 1:3] - first[:, 0:2], second[:, 1:3] - second[:, 0:2]], axis=1
     )  # (N, 4 axes, 2)
     normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)
-    low_a, high_a = _corner_min_max(np.einsum("nci,nai->nac", first, normals))
-    low_b, high_b = _corner_min_max(np.einsum("nci,nai->nac", second, normals))
+    low_a, high_a = corner_min_max(np.einsum("nci,nai->nac", first, normals))
+    low_b, high_b = corner_min_max(np.einsum("nci,nai->nac", second, normals))
     separated = (high_a < low_b) | (high_b < low_a)  # (N, 4 axes)
     return ~(separated[:, 0] | separated[:, 1] | separated[:, 2] | separated[:, 3])
 
@@ -208,10 +208,10 @@ def candidate_pairs(
     empty = np.zeros(0, dtype=int)
     if object_corners.shape[0] == 0:
         return empty, empty, empty
-    ego_x0, ego_x1 = _corner_min_max(ego_corners[..., 0])  # (B, S)
-    ego_y0, ego_y1 = _corner_min_max(ego_corners[..., 1])
-    obj_x0, obj_x1 = _corner_min_max(object_corners[..., 0])  # (A, S)
-    obj_y0, obj_y1 = _corner_min_max(object_corners[..., 1])
+    ego_x0, ego_x1 = corner_min_max(ego_corners[..., 0])  # (B, S)
+    ego_y0, ego_y1 = corner_min_max(ego_corners[..., 1])
+    obj_x0, obj_x1 = corner_min_max(object_corners[..., 0])  # (A, S)
+    obj_y0, obj_y1 = corner_min_max(object_corners[..., 1])
     obj_x0 = np.where(object_valid, obj_x0, np.inf)
     obj_y0 = np.where(object_valid, obj_y0, np.inf)
     obj_x1 = np.where(object_valid, obj_x1, -np.inf)

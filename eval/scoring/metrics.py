@@ -22,6 +22,7 @@ from eval.scoring.geometry import (
     Tracks,
     bearing,
     candidate_pairs,
+    corner_min_max,
     ego_coords,
 )
 from eval.scoring.inputs import RedLights, Scene
@@ -112,45 +113,60 @@ class EgoAreas:
     rear_axle_in_intersection: np.ndarray
 
 
+# Point index of the rear axle in the map-area tests (after the 4 corners and the centre).
+REAR_AXLE = CENTER + 1
+
+
+def _in_bounds(xy: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Points (..., 2) inside (or on) boxes (..., 4) (xmin, ymin, xmax, ymax)."""
+    x, y = xy[..., 0], xy[..., 1]
+    inside_x = (x >= bounds[..., 0]) & (x <= bounds[..., 2])
+    return inside_x & (y >= bounds[..., 1]) & (y <= bounds[..., 3])
+
+
 def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> EgoAreas:
-    """Classify every ego box against the map (one vectorised STRtree query).
+    """Classify every ego box against the map (bounding boxes, then exact point tests).
 
     Args:
         states: (B, T, 11); coords: (B, T, 5, 2) corners and centre.
     """
     batch, steps = states.shape[:2]
-    points = np.concatenate([coords, states[:, :, None, :2]], axis=2).reshape(-1, 6, 2)
-    # Box-level bounding-box candidates in numpy, then exact strict point-in-polygon
-    # tests (shapely contains_xy on prepared polygons) for the candidate pairs only.
-    low, high = points.min(axis=1), points.max(axis=1)  # (N, 2)
+    corners = coords[:, :, :4].reshape(-1, 4, 2)
+    # Box-level bounding-box candidates in numpy (the corners' box also holds the centre
+    # and the rear axle), then exact strict point-in-polygon tests (shapely contains_xy on
+    # prepared polygons) for the candidate pairs only.
+    x0, x1 = corner_min_max(corners[..., 0])
+    y0, y1 = corner_min_max(corners[..., 1])
     bounds = context.bounds
     overlap = (
-        (low[:, None, 0] <= bounds[None, :, 2])
-        & (high[:, None, 0] >= bounds[None, :, 0])
-        & (low[:, None, 1] <= bounds[None, :, 3])
-        & (high[:, None, 1] >= bounds[None, :, 1])
+        (x0[:, None] <= bounds[None, :, 2])
+        & (x1[:, None] >= bounds[None, :, 0])
+        & (y0[:, None] <= bounds[None, :, 3])
+        & (y1[:, None] >= bounds[None, :, 1])
     )
     pair_box, pair_polygon = np.nonzero(overlap)
-    box_index = np.repeat(pair_box, 6)
-    which = np.tile(np.arange(6), len(pair_box))
-    polygon_index = np.repeat(pair_polygon, 6)
-    xy = points[box_index, which]
     # Only the tests a flag below reads: corners against every polygon, the centre against
     # on-route lanes and intersections, the rear axle against intersections; and only
     # points inside the polygon's bounds (a point outside them is never strictly inside).
-    polygon_bounds = bounds[polygon_index]
-    needed = (
-        (which < 4)
-        | ((which == CENTER) & (context.on_route | context.is_intersection)[polygon_index])
-        | ((which == 5) & context.is_intersection[polygon_index])
-    ) & (
-        (xy[:, 0] >= polygon_bounds[:, 0])
-        & (xy[:, 0] <= polygon_bounds[:, 2])
-        & (xy[:, 1] >= polygon_bounds[:, 1])
-        & (xy[:, 1] <= polygon_bounds[:, 3])
-    )
+    pair_bounds = bounds[pair_polygon]
+    corner_xy = corners[pair_box]  # (pairs, 4, 2)
+    pair, corner = np.nonzero(_in_bounds(corner_xy, pair_bounds[:, None]))
+    box_parts, which_parts, polygon_parts = [pair_box[pair]], [corner], [pair_polygon[pair]]
+    xy_parts = [corner_xy[pair, corner]]
+    for which_point, points, wanted in (
+        (CENTER, coords[:, :, CENTER].reshape(-1, 2), context.on_route | context.is_intersection),
+        (REAR_AXLE, states[:, :, :2].reshape(-1, 2), context.is_intersection),
+    ):
+        chosen = np.flatnonzero(wanted[pair_polygon])
+        xy = points[pair_box[chosen]]
+        keep = _in_bounds(xy, pair_bounds[chosen])
+        chosen, xy = chosen[keep], xy[keep]
+        box_parts.append(pair_box[chosen])
+        which_parts.append(np.full(len(chosen), which_point))
+        polygon_parts.append(pair_polygon[chosen])
+        xy_parts.append(xy)
     box_index, which, polygon_index, xy = (
-        box_index[needed], which[needed], polygon_index[needed], xy[needed]
+        np.concatenate(parts) for parts in (box_parts, which_parts, polygon_parts, xy_parts)
     )
     inside = shapely.contains_xy(context.polygons[polygon_index], xy[:, 0], xy[:, 1])
     box_index, which, polygon_index = box_index[inside], which[inside], polygon_index[inside]
@@ -183,7 +199,7 @@ def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> Eg
     centre_junction = np.zeros(num_boxes, dtype=bool)
     centre_junction[box_index[centre & in_intersection]] = True
     rear_junction = np.zeros(num_boxes, dtype=bool)
-    rear_junction[box_index[(which == 5) & in_intersection]] = True
+    rear_junction[box_index[(which == REAR_AXLE) & in_intersection]] = True
 
     shape = (batch, steps)
     return EgoAreas(
