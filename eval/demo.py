@@ -9,7 +9,8 @@ Stages, each cached so a rerun resumes where the last one stopped:
   3. training: every configuration of the size, every seed (orbax checkpoints, resumable);
   4. evaluation: EPDMS under nominal, sensor and prior corruptions (records cached);
   5. the report: Tables 1, 3, 4, 5 as text, CSV, JSON and PNG, BEV figures of the best
-     and worst navhard scenes, printed and written under `runs/demo/report/`.
+     and worst navhard scenes, printed and written under `runs/demo/report/` (stage wall
+     times of every run appended to `timings.jsonl`).
 """
 
 from __future__ import annotations
@@ -300,7 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     figures = scene_figures(config, splits, runs_dir / "evaluations", out)
     lap("report", t)
     timings["total"] = round(time.perf_counter() - start, 1)
-    (out / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
+    # One line per run: a rerun that finds stages cached records its own (short) times.
+    with (out / "timings.jsonl").open("a") as log:
+        log.write(json.dumps(timings) + "\n")
     print()
     print(path.read_text())
     say(f"report: {out} ({len(tables)} tables, {len(figures)} scene figures)")

@@ -91,8 +91,10 @@ class DemoConfig:
 
     @property
     def ablation_rows(self) -> tuple[tuple[str, str, ModelPlan], ...]:
-        """The Table 5 rows whose models this size trains."""
-        return tuple(row for row in ABLATION_ROWS if row[2] in self.models)
+        """The Table 5 rows whose models this size trains, for the groups where at least
+        one ablation (a model other than the full PriorEye) is trained."""
+        groups = {d for d, _, m in ABLATION_ROWS if m in self.models and m != PRIOREYE}
+        return tuple(row for row in ABLATION_ROWS if row[0] in groups and row[2] in self.models)
 
 
 _DEMO_SPLITS = (

@@ -61,6 +61,11 @@ def test_plan_feeds_every_table(size):
     # Table 5: one number per configured row, the baseline in the caption.
     assert all(row[2].n == len(config.seeds) for row in tables["table5_val"].rows)
     assert len(tables["table5_val"].rows) == len(config.ablation_rows)
+    # Only groups with a trained ablation appear: demo trains P only and C only.
+    groups = {row[0] for row in config.ablation_rows}
+    assert groups == ({"Memory components"} if size == "demo" else
+                      {"Retrieval strategy", "Memory components", "Contextual memory",
+                       "Memory gate"})
     assert "--" not in tables["table5_val"].title
     # Table 1 on navhard: stage 1 and stage 2 rows for the planners and the references.
     labels = [row[0] for row in tables["table1_navhard"].rows if row[0]]
