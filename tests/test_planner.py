@@ -1,0 +1,202 @@
+"""The planner, its configs, loss and schedule: shapes and values without training.
+
+Parameter trees come from `jax.eval_shape` (nothing compiles), so these tests are fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import prioreye_jax
+from train.config import (
+    SIZES,
+    DataConfig,
+    OptimConfig,
+    TrainConfig,
+    from_dict,
+    load_file,
+    override,
+    to_dict,
+)
+from train.retrofit import merge_baseline
+from train.state import build_model, example_batch, learning_rate_schedule, make_optimizer
+from train.step import displacement_errors, trajectory_loss
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CONFIGS = sorted(p for p in (ROOT / "train/configs").glob("*.py")
+                 if p.stem not in ("__init__", "common"))  # fmt: skip
+
+
+def _param_shapes(config: TrainConfig):
+    model = build_model(config)
+    batch = example_batch(config, batch_size=2)
+    variables = jax.eval_shape(
+        lambda: model.init(jax.random.PRNGKey(0), batch.observation, batch.ego_status,
+                           batch.priors())  # fmt: skip
+    )
+    return variables
+
+
+def _count(tree) -> int:
+    return sum(math.prod(x.shape) for x in jax.tree.leaves(tree))
+
+
+def test_baseline_and_prioreye_differ_only_by_the_module():
+    prioreye = _param_shapes(load_file(str(ROOT / "train/configs/prioreye.py:tiny")))
+    baseline = _param_shapes(load_file(str(ROOT / "train/configs/baseline.py:tiny")))
+    params = dict(prioreye["params"])
+    memory = params.pop("memory")
+    assert jax.tree.map(lambda x: x.shape, params) == jax.tree.map(
+        lambda x: x.shape, dict(baseline["params"]))
+    assert "batch_stats" not in baseline  # the planner itself keeps no batch statistics
+    assert set(prioreye["batch_stats"]) == {"memory"}
+    config = load_file(str(ROOT / "train/configs/prioreye.py:tiny"))
+    reference, _ = jax.eval_shape(
+        lambda: prioreye_jax.init(jax.random.key(0), build_model(config).memory))
+    assert _count(memory) == _count(reference.weights)
+
+
+def test_full_size_module_is_the_papers_713k():
+    config = load_file(str(ROOT / "train/configs/prioreye.py:full"))
+    assert config.planner.width == 256 and config.data.prior_dim == 768
+    memory = _param_shapes(config)["params"]["memory"]
+    assert _count(memory) == 713_664  # MODULE.md / paper: 713K
+
+
+def test_planner_outputs_and_token_count():
+    config = load_file(str(ROOT / "train/configs/prioreye.py:tiny"))
+    model = build_model(config)
+    batch = example_batch(config, batch_size=3)
+    variables = _param_shapes(config)
+    (poses, aux) = jax.eval_shape(
+        lambda v: model.apply(v, batch.observation, batch.ego_status, batch.priors()),
+        variables)  # fmt: skip
+    assert poses.shape == (3, 8, 3) and poses.dtype == jnp.float32
+    assert {"attention_persistent", "attention_context", "gate_mean"} <= set(aux)
+    assert variables["params"]["position"].shape == (65, config.planner.width)  # 8x8 + ego
+
+
+def test_planner_bad_input_is_a_clear_error():
+    config = load_file(str(ROOT / "train/configs/prioreye.py:tiny"))
+    odd = dataclasses.replace(config, data=dataclasses.replace(config.data, image_shape=(72, 72)))
+    with pytest.raises(ValueError, match="not divisible into a 8x8 token grid"):
+        _param_shapes(odd)
+    model = build_model(config)
+    batch = example_batch(config)
+    with pytest.raises(ValueError, match="uses priors"):
+        jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), batch.observation,
+                                          batch.ego_status, None))  # fmt: skip
+
+
+def test_loss_and_displacement_against_numpy():
+    rng = np.random.default_rng(0)
+    poses = rng.normal(size=(4, 8, 3)).astype(np.float32)
+    target = rng.normal(size=(4, 8, 3)).astype(np.float32)
+    expected_l1 = np.abs(poses.astype(np.float64) - target).mean()
+    distance = np.sqrt(((poses[..., :2] - target[..., :2]).astype(np.float64) ** 2).sum(-1))
+    for fn in (lambda p, t: (trajectory_loss(p, t), displacement_errors(p, t)),):
+        for call in (fn, jax.jit(fn)):
+            loss, errors = call(poses, target)
+            np.testing.assert_allclose(float(loss), expected_l1, rtol=1e-6)
+            np.testing.assert_allclose(float(errors["ade"]), distance.mean(), rtol=1e-6)
+            np.testing.assert_allclose(float(errors["fde"]), distance[:, -1].mean(), rtol=1e-6)
+    # One sample at a time, averaged, equals the batch (equal weights per sample).
+    per_sample = [float(trajectory_loss(poses[i : i + 1], target[i : i + 1])) for i in range(4)]
+    np.testing.assert_allclose(np.mean(per_sample), expected_l1, rtol=1e-6)
+
+
+def test_schedule_is_warmup_then_cosine():
+    optim = OptimConfig(learning_rate=2e-3, warmup_steps=10, total_steps=110, end_factor=0.1)
+    schedule = learning_rate_schedule(optim)
+    end = 2e-3 * 0.1
+    for step in (0, 5, 10, 35, 60, 110):
+        if step <= 10:
+            expected = 2e-3 * step / 10
+        else:
+            progress = (step - 10) / 100
+            expected = end + (2e-3 - end) * 0.5 * (1 + math.cos(math.pi * progress))
+        np.testing.assert_allclose(float(schedule(step)), expected, rtol=1e-5, atol=1e-12)
+    with pytest.raises(ValueError, match="must exceed"):
+        learning_rate_schedule(OptimConfig(warmup_steps=10, total_steps=10))
+
+
+def test_weight_decay_skips_vectors():
+    optim = OptimConfig(learning_rate=0.1, weight_decay=0.5, warmup_steps=0, total_steps=10)
+    tx = make_optimizer(optim)
+    params = {"kernel": jnp.ones((2, 2), jnp.float32), "bias": jnp.ones((2,), jnp.float32)}
+    grads = jax.tree.map(jnp.zeros_like, params)
+    with jax.numpy_dtype_promotion("standard"):  # optax's Adam (see train.step)
+        updates, _ = jax.jit(tx.update)(grads, tx.init(params), params)
+    np.testing.assert_allclose(updates["kernel"], -0.1 * 0.5 * np.ones((2, 2)), rtol=1e-6)
+    np.testing.assert_array_equal(updates["bias"], np.zeros(2))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_config_files_load_at_every_size(path):
+    for size in SIZES:
+        config = load_file(f"{path}:{size}")
+        assert isinstance(config, TrainConfig)
+        assert from_dict(TrainConfig, to_dict(config)) == config  # JSON round trip
+        if config.planner.use_priors:
+            memory = build_model(config).memory
+            assert isinstance(memory, prioreye_jax.Config)
+            assert memory.dim == config.planner.width
+
+
+def test_ablation_configs_set_the_table5_switches():
+    def memory(name):
+        return build_model(load_file(str(ROOT / f"train/configs/{name}.py"))).memory
+
+    assert not memory("p_only").use_context and memory("p_only").use_persistent
+    assert not memory("c_only").use_persistent and memory("c_only").use_context
+    assert not memory("psi_only").use_visual and memory("psi_only").use_spatial
+    assert not memory("phi_only").use_spatial and memory("phi_only").use_visual
+    plain = memory("gate_plain")
+    assert not plain.gate_distance and not plain.gate_cosine
+    assert memory("gate_distance").gate_distance and not memory("gate_distance").gate_cosine
+    assert memory("gate_cosine").gate_cosine and not memory("gate_cosine").gate_distance
+    full = memory("prioreye")
+    assert full.use_persistent and full.use_context and full.gate_distance and full.gate_cosine
+    assert load_file(str(ROOT / "train/configs/proximity.py")).data.retrieval == "proximity"
+    assert load_file(str(ROOT / "train/configs/prioreye.py")).data.retrieval == "intention"
+    assert build_model(load_file(str(ROOT / "train/configs/baseline.py"))).memory is None
+
+
+def test_config_errors_and_overrides(tmp_path):
+    config = load_file(str(ROOT / "train/configs/prioreye.py:tiny"))
+    changed = override(config, "optim.total_steps=50")
+    assert changed.optim.total_steps == 50 and changed.optim == dataclasses.replace(
+        config.optim, total_steps=50)
+    assert override(config, "module.num_persistent=2").module["num_persistent"] == 2
+    with pytest.raises(ValueError, match="no field 'total_step'"):
+        override(config, "optim.total_step=50")
+    with pytest.raises(ValueError, match="key=value"):
+        override(config, "optim.total_steps")
+    with pytest.raises(ValueError, match="unknown size"):
+        load_file(str(ROOT / "train/configs/prioreye.py:huge"))
+    with pytest.raises(ValueError, match="not found"):
+        load_file(str(tmp_path / "missing.py"))
+    with pytest.raises(ValueError, match="has no field"):
+        from_dict(DataConfig, {"batch": 3})
+    clash = dataclasses.replace(config, module={**config.module, "dim": 64})
+    with pytest.raises(ValueError, match="contradict"):
+        build_model(clash)
+
+
+def test_merge_baseline_checks_shapes():
+    fresh = {"encoder": {"w": np.zeros((2, 2))}, "memory": {"p": np.ones(3)}}
+    base = {"encoder": {"w": np.full((2, 2), 7.0)}}
+    merged = merge_baseline(fresh, base)
+    np.testing.assert_array_equal(merged["encoder"]["w"], base["encoder"]["w"])
+    np.testing.assert_array_equal(merged["memory"]["p"], np.ones(3))
+    with pytest.raises(ValueError, match="other shapes"):
+        merge_baseline(fresh, {"encoder": {"w": np.zeros((3, 2))}})
+    with pytest.raises(ValueError, match="lacks parameters"):
+        merge_baseline({**fresh, "head": {"b": np.zeros(1)}}, base)

@@ -1,0 +1,150 @@
+"""Training speed on this machine: `python -m train.benchmark [--size demo] [--steps 10]`.
+
+Builds a small real dataset in a temporary folder (netgenerate grid, SUMO traffic, bank
+with 768-d embeddings), then times, for the baseline and +PriorEye at the chosen size:
+compile time of the train step, median step time after compilation, samples per second,
+and the CPU time of building one batch (memmap reads + numpy retrieval). Ratios are
+measured in the same run; the summary line gives the module's training overhead and
+whether the input pipeline keeps up with the step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import pathlib
+import platform
+import statistics
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+
+def _matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
+    a = jax.numpy.ones((size, size), jax.numpy.float32)
+    matmul = jax.jit(lambda x: x @ x)
+    matmul(a).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        matmul(a).block_until_ready()
+        times.append(time.perf_counter() - start)
+    return 2 * size**3 / statistics.median(times) / 1e9
+
+
+def _data(root: pathlib.Path, tokens: int) -> tuple[pathlib.Path, pathlib.Path]:
+    from memory_bank import LaneGraph, MemoryBank, netgenerate
+    from memory_bank.bank import Imperfections
+    from scenes.dataset import SplitConfig, generate_split
+    from scenes.encoder import make_encoder
+    from scenes.street_view import make_renderer
+
+    net = netgenerate(root, "grid", grid_number=4, grid_length=100)
+    split = SplitConfig(split="bench", seed=0, tokens=tokens, window_s=(10.0, 60.0))
+    generate_split(net, split, root / "split", progress=False)
+    graph = LaneGraph.from_sumo(net)
+    encode = make_encoder()
+    render = make_renderer(graph, net, size=32, drift=0.1, seed=0)
+    MemoryBank.build(
+        graph, encode, render, spacing=5.0, batch_size=256, dtype="float32",
+        imperfections=Imperfections(), encoder_name=encode.name, renderer_name=render.name,
+        map_name="grid", directory=root / "bank", progress=False,
+    )  # fmt: skip
+    return root / "split", root / "bank"
+
+
+def _time_config(
+    path: str, size: str, steps: int, split_dir, bank_dir, fast_compile: bool
+) -> dict[str, float]:
+    from scenes.dataset import open_split
+    from train import parallel
+    from train.config import load_file
+    from train.experiment import experiment
+    from train.pipeline import build_batch, make_retriever, step_indices
+    from train.trainer import resolve
+
+    config = load_file(f"{path}:{size}")
+    config = dataclasses.replace(config, fast_compile=fast_compile)
+    split = open_split(split_dir)
+    retriever = None
+    if config.planner.use_priors:
+        retriever = make_retriever(config.data, split, bank_dir)
+    config = resolve(config, split, retriever)
+    built = experiment(config)
+    state = built.initial_state()
+    tokens = len(split.arrays["ego_pose"])
+    size_b = config.data.batch_size
+
+    def batch(step: int):
+        indices = step_indices(tokens, size_b, seed=0, step=step)
+        return build_batch(split, indices, retriever)
+
+    build_times = []
+    for step in range(steps):
+        start = time.process_time()
+        batch(step)
+        build_times.append(time.process_time() - start)
+    first = parallel.shard_batch(batch(0), built.mesh)
+    start = time.perf_counter()
+    compiled = built.train_step.lower(state, first).compile()
+    compile_s = time.perf_counter() - start
+    state, metrics = compiled(state, first)
+    jax.block_until_ready(metrics)
+    step_times = []
+    for step in range(1, steps + 1):
+        device_batch = parallel.shard_batch(batch(step), built.mesh)
+        start = time.perf_counter()
+        state, metrics = compiled(state, device_batch)
+        jax.block_until_ready(metrics)
+        step_times.append(time.perf_counter() - start)
+    step_s = statistics.median(step_times)
+    return {
+        "batch": size_b,
+        "compile_s": compile_s,
+        "step_ms": 1e3 * step_s,
+        "p90_ms": 1e3 * float(np.percentile(step_times, 90)),
+        "samples_per_s": size_b / step_s,
+        "batch_build_ms": 1e3 * statistics.median(build_times),
+        "params": sum(x.size for x in jax.tree.leaves(state.params)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--size", default="demo", choices=("tiny", "demo", "full"))
+    parser.add_argument("--steps", type=int, default=10, help="timed steps per config")
+    parser.add_argument("--tokens", type=int, default=128, help="tokens of the bench split")
+    parser.add_argument("--fast-compile", action="store_true",
+                        help="compile at XLA backend optimisation level 0 (TrainConfig)")
+    args = parser.parse_args()
+    root = pathlib.Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as folder:
+        split_dir, bank_dir = _data(pathlib.Path(folder), args.tokens)
+        gflops = _matmul_gflops()
+        rows = {
+            name: _time_config(str(root / f"train/configs/{name}.py"), args.size, args.steps,
+                               split_dir, bank_dir, args.fast_compile)
+            for name in ("baseline", "prioreye")
+        }  # fmt: skip
+    print(f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"jax {jax.__version__}, devices {jax.device_count()}, "
+          f"matmul 1024^3 {gflops:.0f} GFLOP/s (same run)")
+    print(f"{'config':<10} {'batch':>5} {'params':>9} {'compile s':>9} {'step ms':>8} "
+          f"{'p90 ms':>7} {'samples/s':>9} {'batch build ms':>14}")
+    for name, row in rows.items():
+        print(f"{name:<10} {row['batch']:>5} {row['params']:>9,} {row['compile_s']:>9.1f} "
+              f"{row['step_ms']:>8.1f} {row['p90_ms']:>7.1f} {row['samples_per_s']:>9.1f} "
+              f"{row['batch_build_ms']:>14.1f}")
+    base, prior = rows["baseline"], rows["prioreye"]
+    overhead = prior["step_ms"] / base["step_ms"]
+    feed = prior["batch_build_ms"] / prior["step_ms"]
+    print(f"summary: size {args.size}, fast_compile={args.fast_compile}: +PriorEye "
+          f"step {overhead:.2f}x the baseline's; a batch (with retrieval) takes {feed:.2f}x a step "
+          f"({'keeps up with one prefetch thread' if feed < 1 else 'is the bottleneck'})")
+
+
+if __name__ == "__main__":
+    main()
