@@ -32,9 +32,11 @@ def bar_series(table: Table) -> tuple[list[str], list[str], np.ndarray, np.ndarr
     groups = [table.header[i] for i in numeric]
     series: list[str] = []
     last_label = ""
+    first_numeric = min(numeric) if numeric else len(table.header)
     for row in table.rows:
-        texts = [c for i, c in enumerate(row) if i not in numeric and isinstance(c, str) and c]
-        label = " ".join(texts)
+        # The label is the row's leading text cells (method, stage); trailing text cells
+        # (e.g. a mean degradation) are not part of it.
+        label = " ".join(str(c) for c in row[:first_numeric] if isinstance(c, str) and c)
         # Continuation rows (stage 2 of a planner) carry only the stage: prefix the planner.
         if row[0] == "" and last_label:
             label = f"{last_label} {label}".strip()
@@ -114,7 +116,7 @@ def best_worst_figures(
     """BEV figures of the `count` best and worst tokens of an open `scenes` split.
 
     scores: float [T] token scores that rank the tokens (NaN = not scored); plans: label ->
-    float [T, 8, 3] plans drawn in every figure (the human log is added). Files:
+    float [T, 8, 3] plans drawn in every figure (`scenes.plot.bev` adds the human log). Files:
     `bev_<name>_best<k>.png`, `bev_<name>_worst<k>.png`.
     """
     from eval.runner import best_and_worst
@@ -126,7 +128,6 @@ def best_worst_figures(
         for rank, index in enumerate(indices):
             token = split.token(index)
             drawn = {label: poses[index] for label, poses in plans.items()}
-            drawn["human"] = token.future
             title = f"{name} token {index} ({kind} {rank + 1}), EPDMS {100 * scores[index]:.1f}"
             path = Path(out_dir) / f"bev_{name}_{kind}{rank + 1}.png"
             paths.append(bev_figure(roadmap, token, drawn, path, title=title))

@@ -163,3 +163,14 @@ def test_bar_chart_series_and_png(tmp_path):
     path = plots.bar_chart(table, tmp_path / "t1.png")
     image = matplotlib.image.imread(path)
     assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
+
+
+def test_bar_series_labels_skip_trailing_text():
+    from eval import plots
+
+    evals = [_evaluation("b", "nominal", 0, 0.5), _evaluation("b", "sensor/frost", 0, 0.4)]
+    table = report.table4(evals, split="test", planners={"Baseline": "b"})
+    groups, series, means, _ = plots.bar_series(table)
+    assert series == ["Baseline"]  # not "Baseline -20.0%" from the mean-degradation column
+    assert groups[:3] == ["Nominal", "Fingerprints", "Handprints"]
+    assert means[0, 0] == pytest.approx(50.0) and math.isnan(means[0, 1])
