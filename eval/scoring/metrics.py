@@ -272,17 +272,18 @@ def no_at_fault_collision(
     value = np.where(
         tracks.is_agent[objects], config.agent_collision_score, config.static_collision_score
     )
-    ignored: list[set[int]] = [set() for _ in range(batch)]
-    for row, obj, fault, cost in zip(
-        rows.tolist(), objects.tolist(), at_fault.tolist(), value.tolist(), strict=True
-    ):
-        if obj in ignored[row]:
-            continue
-        if fault:
-            scores[row] = min(scores[row], cost)
-        else:
-            ignored[row].add(obj)
+    # Walking the contacts in time order, an object's first contact decides: not at fault
+    # -> ignored afterwards; at fault -> its cost (the same for all its later contacts).
+    first = _first_contacts(rows, objects, len(tracks.ids))
+    decisive = first[at_fault[first]]
+    np.minimum.at(scores, rows[decisive], value[decisive])
     return scores
+
+
+def _first_contacts(rows: np.ndarray, objects: np.ndarray, num_objects: int) -> np.ndarray:
+    """Indices of the first (row, object) occurrence in arrays already in time order."""
+    _, first = np.unique(rows * max(num_objects, 1) + objects, return_index=True)
+    return first
 
 
 def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:
@@ -392,17 +393,11 @@ def time_to_collision(
     violation = (angle < np.deg2rad(config.agent_ahead_angle_deg)) | (
         risky_area & ~(angle > np.deg2rad(config.agent_behind_angle_deg))
     )
-    moving = speeds[rows, time] >= config.ttc_stopped_speed_threshold
-    ignored: list[set[int]] = [set() for _ in range(batch)]
-    for row, obj, move, bad in zip(
-        rows.tolist(), objects.tolist(), moving.tolist(), violation.tolist(), strict=True
-    ):
-        if obj in ignored[row] or not move:
-            continue
-        if bad:
-            scores[row] = 0.0
-        else:
-            ignored[row].add(obj)
+    # In time order, contacts while the ego is (nearly) stopped are skipped; an object's
+    # first other contact decides: a violation scores 0, otherwise it is ignored afterwards.
+    moving = np.flatnonzero(speeds[rows, time] >= config.ttc_stopped_speed_threshold)
+    first = moving[_first_contacts(rows[moving], objects[moving], len(tracks.ids))]
+    scores[rows[first[violation[first]]]] = 0.0
     return scores
 
 
