@@ -433,9 +433,9 @@ def evaluate_all(
     for run in runs:
         planner = load_planner(run.workdir)
         for split in splits:
-            retriever = planner.retriever(split.split, bank_dir) if planner.use_priors else None
             if planner.use_priors and bank_dir is None:
                 raise ValueError(f"{run.label!r} uses priors: pass the memory bank (--bank)")
+            retriever = planner.retriever(split.split, bank_dir) if planner.use_priors else None
             for condition in conditions:
                 if condition.prior is not None and not planner.use_priors:
                     continue
