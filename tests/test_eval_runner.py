@@ -203,3 +203,12 @@ def test_cli_end_to_end_matches_the_library(world, nominal, tmp_path):
     assert (out / "csv" / "table4_test.csv").read_text().count("\n") >= 3
     for kind in ("best1", "worst1"):
         assert (out / "plots" / f"bev_test_{kind}.png").stat().st_size > 1000
+
+
+def test_planner_with_priors_needs_the_bank(world):
+    run = runner.PlannerRun(label="ours", workdir=world["root"] / "run")
+    with pytest.raises(ValueError, match="pass the memory bank"):
+        runner.evaluate_all([run], [world["test"]], bank_dir=None, references=False,
+                            progress=False)
+    with pytest.raises(ValueError, match="pass the memory bank"):
+        runner.plan_split(world["planner"], world["test"], bank_dir=None)
