@@ -399,7 +399,7 @@ class PlannerRun:
 
 @dataclasses.dataclass
 class Results:
-    """Everything one evaluation session produced.
+    """Everything one `evaluate_all` call produced.
 
     evaluations: one record per (planner, seed, split, condition), plus reference rows.
     rows: per-token scorer rows under the same key (label, seed, split, condition name).
