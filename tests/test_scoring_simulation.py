@@ -87,6 +87,60 @@ def test_tracker_follows_a_slow_tight_turn_within_centimetres(radius: float, spe
     np.testing.assert_allclose(states[0, :, State.YAW_RATE], speed / radius, rtol=0.03)
 
 
+def _front_bumper_circle(times: np.ndarray, radius: float, speed: float) -> np.ndarray:
+    """Front-bumper positions (N, 2) on a circle centred at (0, radius), counter-clockwise."""
+    phase = speed * times / radius
+    return np.stack([radius * np.sin(phase), radius * (1 - np.cos(phase))], -1)
+
+
+def _plan_from(poses: np.ndarray) -> np.ndarray:
+    """World poses (9, 3) at t = 0, 0.5 ... 4 s -> a plan (1, 8, 3) in the frame of poses[0]."""
+    delta = poses[1:, :2] - poses[0, :2]
+    cos, sin = np.cos(poses[0, 2]), np.sin(poses[0, 2])
+    return np.stack([cos * delta[:, 0] + sin * delta[:, 1], -sin * delta[:, 0] + cos * delta[:, 1],
+                     poses[1:, 2] - poses[0, 2]], -1)[None]
+
+
+def test_a_sliding_rear_axle_is_not_followed_but_its_tractrix_is() -> None:
+    # The same front-bumper path (a 9 m circle at 2 m/s) gives two logged rear axles:
+    # 4.049 m behind the front along the front path's tangent (it slides 24 degrees off its
+    # heading), or the tractrix the real rear axle traces (it moves along its heading).
+    radius, speed, front_length = 9.0, 2.0, CONFIG.vehicle.front_length
+    wheel_base = CONFIG.vehicle.wheel_base
+    samples = 0.5 * np.arange(9)
+    front = _front_bumper_circle(samples, radius, speed)
+    tangent = speed * samples / radius
+    sliding = np.concatenate(
+        [front - front_length * np.stack([np.cos(tangent), np.sin(tangent)], -1),
+         tangent[:, None]], -1)
+    start = start_state(speed)
+    start[State.STEER] = np.arctan(wheel_base / radius)
+    reference, states = simulate_plans(start, _plan_from(sliding), CONFIG)
+    assert np.linalg.norm(states[0, :, :2] - reference[0, :, :2], axis=-1).max() > 2.0
+
+    dense = np.arange(-2000, 401) * 0.01  # from -20 s so the tractrix has settled at t = 0
+    path = _front_bumper_circle(dense, radius, speed)
+    rear = path[0] - [front_length, 0.0]
+    rears, headings = [], []
+    for point in path:
+        direction = point - rear
+        direction /= np.linalg.norm(direction)
+        rear = point - front_length * direction
+        rears.append(rear)
+        headings.append(np.arctan2(direction[1], direction[0]))
+    pick = np.searchsorted(dense, samples - 1e-9)
+    tractrix = np.concatenate([np.asarray(rears)[pick], np.unwrap(headings)[pick, None]], -1)
+    # Steady state: rear axle on the circle of radius sqrt(R^2 - Lf^2), speed scaled alike.
+    inner = np.sqrt(radius**2 - front_length**2)
+    np.testing.assert_allclose(np.hypot(tractrix[:, 0], tractrix[:, 1] - radius), inner,
+                               atol=1e-2)
+    start = start_state(speed * inner / radius, tractrix[0, 2])
+    start[[State.X, State.Y]] = tractrix[0, :2]
+    start[State.STEER] = np.arctan(wheel_base / inner)
+    reference, states = simulate_plans(start, _plan_from(tractrix), CONFIG)
+    assert np.linalg.norm(states[0, :, :2] - reference[0, :, :2], axis=-1).max() < 0.15
+
+
 def test_tracker_reaches_a_lateral_offset_and_speed_change() -> None:
     # Plan: accelerate 10 -> 14 m/s and move 1 m left; the tracker gets there smoothly.
     t = 0.5 * np.arange(1, 9)
