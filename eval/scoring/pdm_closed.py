@@ -134,19 +134,31 @@ def _leading_obstacles(
     speed = np.zeros((steps, 0))
     on_path = np.zeros((len(offsets), steps, 0), dtype=bool)
     if num:
-        centres = tracks.pose[..., :2].reshape(-1, 2)
-        s, d, tangent = path.project(centres)
-        s, d, tangent = (v.reshape(num, steps).T for v in (s, d, tangent))  # (S, A)
-        relative = tracks.pose[..., 2].T - tangent
-        length, width = tracks.size[:, 0], tracks.size[:, 1]
+        # An object whose centre stays farther from the path's bounding box than the widest
+        # lateral path reaches (offset + half ego width + half its diagonal) is never on a
+        # path: it is not projected (its on_path stays False, station and speed unused).
+        low, high = path.points.min(axis=0), path.points.max(axis=0)
+        centres = tracks.pose[..., :2]  # (A, S, 2)
+        outside = np.maximum(np.maximum(low - centres, centres - high), 0.0)
+        reach = (np.abs(offsets).max() + half_width
+                 + 0.5 * np.hypot(tracks.size[:, 0], tracks.size[:, 1]))
+        near = np.flatnonzero((np.hypot(outside[..., 0], outside[..., 1]) <= reach[:, None])
+                              .any(axis=1))
+        station = np.zeros((steps, num))
+        speed = np.zeros((steps, num))
+        on_path = np.zeros((len(offsets), steps, num), dtype=bool)
+        s, d, tangent = path.project(centres[near].reshape(-1, 2))
+        s, d, tangent = (v.reshape(len(near), steps).T for v in (s, d, tangent))  # (S, A')
+        relative = tracks.pose[near, :, 2].T - tangent
+        length, width = tracks.size[near, 0], tracks.size[near, 1]
         half_long = 0.5 * (np.abs(length * np.cos(relative)) + np.abs(width * np.sin(relative)))
         half_lat = 0.5 * (np.abs(length * np.sin(relative)) + np.abs(width * np.cos(relative)))
-        velocity = tracks.velocity.transpose(1, 0, 2)
+        velocity = tracks.velocity[near].transpose(1, 0, 2)
         along = velocity[..., 0] * np.cos(tangent) + velocity[..., 1] * np.sin(tangent)
-        station = s - half_long
-        speed = np.maximum(along, 0.0)
+        station[:, near] = s - half_long
+        speed[:, near] = np.maximum(along, 0.0)
         lateral_gap = np.abs(d[None] - offsets[:, None, None]) - half_lat[None]
-        on_path = (lateral_gap <= half_width) & tracks.valid.T[None]
+        on_path[:, :, near] = (lateral_gap <= half_width) & tracks.valid[near].T[None]
     if red_polygons:
         vertices = [shapely.get_coordinates(p.exterior) for p in red_polygons]
         entry = np.array([path.project(v)[0].min() for v in vertices])
