@@ -90,7 +90,7 @@ def train_step(
     )
     metrics = {
         "loss": loss,
-        "grad_norm": optax.global_norm(grads),
+        "grad_norm": optax.tree.norm(grads),
         **displacement_errors(poses, batch.target),
         **summarise_aux(aux),
     }
