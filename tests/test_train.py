@@ -34,7 +34,7 @@ from train.metrics_log import read_jsonl
 from train.pipeline import build_batch, make_retriever, step_indices, training_batches
 from train.predict import load_planner
 from train.retrofit import parameter_labels
-from train.trainer import train_and_evaluate
+from train.trainer import train_and_evaluate, validate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TOKENS = 16
@@ -292,7 +292,7 @@ def test_workdir_of_another_config_is_refused(run, data, config):
 _TWO_DEVICE_SCRIPT = """
 import json, sys, jax
 from train.config import load_file
-from train.trainer import train_and_evaluate
+from train.trainer import train_and_evaluate, validate
 config = load_file(sys.argv[1])
 result = train_and_evaluate(config, sys.argv[2], split_dir=sys.argv[3], bank_dir=sys.argv[4],
                             stop_at_step=3, progress=False)
@@ -375,27 +375,37 @@ def test_load_planner_round_trip(run, data):
     _assert_trees_equal(planner.batch_stats, result.state.batch_stats)
     split = open_split(data["split"])
     retriever = planner.retriever(split, data["bank"])
-    batch = build_batch(split, np.array([3, 9]), retriever)
+    batch = build_batch(split, np.array([3, 9, 0, 1]), retriever)
     poses, aux = planner.plan(batch)
-    assert poses.dtype == np.float32 and poses.shape == (2, 8, 3)
+    assert poses.dtype == np.float32 and poses.shape == (4, 8, 3)
     assert np.all(np.abs(poses[..., 2]) <= np.pi)
     for name in ("attention_persistent", "attention_context", "gate_mean"):
-        assert aux[name].shape == (2,)
+        assert aux[name].shape == (4,)
     np.testing.assert_allclose(aux["attention_persistent"] + aux["attention_context"], 1.0,
                                rtol=1e-5)
     np.testing.assert_array_equal(aux["valid_priors"], batch.prior_mask.sum(axis=1))
     # Batched == one at a time.
-    for row in range(2):
+    for row in range(4):
         single, single_aux = planner.plan(jax.tree.map(lambda x, r=row: x[r : r + 1], batch))
         np.testing.assert_allclose(single[0], poses[row], rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(single_aux["gate_mean"][0], aux["gate_mean"][row],
                                    rtol=1e-5)
     # Without priors all attention goes to the persistent memory.
-    corrupted = build_batch(split, np.array([3, 9]), retriever, prior_corruption="spatial")
+    corrupted = build_batch(split, np.array([3, 9, 0, 1]), retriever,
+                            prior_corruption="spatial")
     _, corrupted_aux = planner.plan(corrupted)
     np.testing.assert_allclose(corrupted_aux["attention_persistent"], 1.0, rtol=1e-5)
     with pytest.raises(ValueError, match="uses priors"):
         planner.plan(build_batch(split, np.array([3])))
+    # Validation metrics = the planner's predictions scored here, over tokens 0..15.
+    plans = np.concatenate([planner.plan(build_batch(split, np.arange(k, k + 4), retriever))[0]
+                            for k in range(0, TOKENS, 4)]).astype(np.float64)  # fmt: skip
+    target = np.asarray(split.arrays["future"][:TOKENS], np.float64)
+    metrics = validate(planner.experiment, result.state, split, retriever)
+    np.testing.assert_allclose(metrics["val/loss"], np.abs(plans - target).mean(), rtol=1e-6)
+    distance = np.linalg.norm(plans[..., :2] - target[..., :2], axis=-1)
+    np.testing.assert_allclose(metrics["val/ade"], distance.mean(), rtol=1e-6)
+    np.testing.assert_allclose(metrics["val/fde"], distance[:, -1].mean(), rtol=1e-6)
 
 
 def test_load_planner_errors(run, tmp_path):

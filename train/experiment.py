@@ -27,7 +27,7 @@ from train.state import (
     make_init,
     make_optimizer,
 )
-from train.step import eval_metrics, make_train_step, predict_step
+from train.step import make_train_step, predict_step
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -36,7 +36,6 @@ class Experiment:
 
     train_step: jitted `(state, batch) -> (state, metrics)` (state replicated, batch split
       over the mesh). predict: jitted `(params, batch_stats, batch) -> (poses, aux)`.
-    evaluate: jitted `(params, batch_stats, batch) -> metrics` (loss, ade, fde).
     init: jitted `(params or None) -> TrainState` at step 0.
     """
 
@@ -46,7 +45,6 @@ class Experiment:
     mesh: jax.sharding.Mesh
     train_step: Callable[..., Any]
     predict: Callable[..., Any]
-    evaluate: Callable[..., Any]
     init: Callable[[Any], TrainState]
 
     def abstract_state(self) -> TrainState:
@@ -96,11 +94,8 @@ def _build(config_json: str, devices: tuple[jax.Device, ...]) -> Experiment:
     predict = jax.jit(
         functools.partial(predict_step, apply_fn=model.apply), compiler_options=options
     )
-    evaluate = jax.jit(
-        functools.partial(eval_metrics, apply_fn=model.apply), compiler_options=options
-    )
     init = jax.jit(make_init(config, model, tx), compiler_options=options)
-    return Experiment(config, model, tx, mesh, train_step, predict, evaluate, init)
+    return Experiment(config, model, tx, mesh, train_step, predict, init)
 
 
 def experiment(config: TrainConfig, devices: tuple[jax.Device, ...] | None = None) -> Experiment:

@@ -108,15 +108,3 @@ def predict_step(
         batch.priors(),
         train=False,
     )
-
-
-def eval_metrics(
-    params: Any, batch_stats: Any, batch: Batch, *, apply_fn: Any
-) -> dict[str, jax.Array]:
-    """Loss, ADE and FDE of eval-mode predictions on a batch with targets."""
-    poses, aux = predict_step(params, batch_stats, batch, apply_fn=apply_fn)
-    return {
-        "loss": trajectory_loss(poses, batch.target),
-        **displacement_errors(poses, batch.target),
-        **summarise_aux(aux),
-    }

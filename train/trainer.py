@@ -72,17 +72,25 @@ def _mean_rows(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 
 def validate(built: Experiment, state: TrainState, split: Any, retriever: Any) -> dict[str, float]:
-    """Eval-mode loss / ADE / FDE over the first `eval_batches` batches of `split`."""
+    """Eval-mode `val/loss` (L1), `val/ade` and `val/fde` (metres) over the first
+    `eval_batches` batches of `split` (tokens in order), from the planner's predictions."""
     size = built.config.data.batch_size
     count = min(built.config.eval_batches, len(split.arrays["ego_pose"]) // size)
     if count == 0:
         raise ValueError(f"validation split has fewer tokens than one batch of {size}")
-    rows = []
+    poses, targets = [], []
     for b in range(count):
         batch = build_batch(split, np.arange(b * size, (b + 1) * size), retriever)
-        batch = parallel.shard_batch(batch, built.mesh)
-        rows.append(built.evaluate(state.params, state.batch_stats, batch))
-    return {f"val/{k}": v for k, v in _mean_rows(rows).items()}
+        predicted, _ = built.predict(state.params, state.batch_stats, batch)
+        poses.append(np.asarray(jax.device_get(predicted), np.float64))
+        targets.append(np.asarray(batch.target, np.float64))
+    poses, targets = np.concatenate(poses), np.concatenate(targets)
+    distance = np.linalg.norm(poses[..., :2] - targets[..., :2], axis=-1)
+    return {
+        "val/loss": float(np.mean(np.abs(poses - targets))),
+        "val/ade": float(distance.mean()),
+        "val/fde": float(distance[:, -1].mean()),
+    }
 
 
 def train_and_evaluate(
