@@ -70,6 +70,10 @@ from scenes.world import world_raster
 
 FORMAT = "prioreye-scenes-split"
 FORMAT_VERSION = 1
+# Raised whenever the same config and network give other tokens (2: rear axles as the
+# tractrix of the front bumper, random trips without U-turns), so that a split cut by an
+# older generator is cut again instead of being reused.
+GENERATOR_VERSION = 2
 MANIFEST = "manifest.json"
 NETWORK_FILE = "network.net.xml"
 _CHUNK = 128
@@ -308,7 +312,8 @@ def generate_split(
     Resumable: finished chunks of tokens are kept under `out_dir/.partial/` and reused by a
     rerun with the same config; the manifest is written last, so a directory without one is
     never mistaken for a complete split. The same network and config give byte-identical
-    files, whatever `chunk_size` (tokens per resumable chunk). ValueError for a bad
+    files, whatever `chunk_size` (tokens per resumable chunk). A split made with the same
+    config by an older generator (`GENERATOR_VERSION`) is made again. ValueError for a bad
     network, zero tokens, or an existing split made with another config (pass
     overwrite=True to replace it).
     """
@@ -324,9 +329,11 @@ def generate_split(
         same_network = existing.get("files", {}).get(NETWORK_FILE, {}).get("sha256") == _sha256(
             path
         )
-        if existing.get("config_digest") == config.digest() and same_network and not overwrite:
+        same_args = existing.get("config_digest") == config.digest() and same_network
+        current = existing.get("generator_version", 1) == GENERATOR_VERSION
+        if same_args and current and not overwrite:
             return out
-        if not overwrite:
+        if not same_args and not overwrite:
             raise ValueError(
                 f"{out} already holds split {existing.get('split')!r} made with another config "
                 "or network; pass overwrite=True (--overwrite) or choose another --out"
@@ -350,7 +357,7 @@ def generate_split(
         )
     if manifest_path.exists():
         manifest_path.unlink()
-    partial = out / ".partial" / f"{config.digest()}-{chunk_size}"
+    partial = out / ".partial" / f"g{GENERATOR_VERSION}-{config.digest()}-{chunk_size}"
     partial.mkdir(parents=True, exist_ok=True)
     token_config = config.token_config
     world = world_raster(roadmap, config.observation.world_resolution_m)
@@ -465,6 +472,7 @@ def _assemble(out, chunks, count, config, network_path, network_name, roadmap, l
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
+        "generator_version": GENERATOR_VERSION,
         "split": config.split,
         "seed": config.seed,
         "two_stage": config.two_stage,
@@ -654,6 +662,7 @@ def open_split(directory: str | os.PathLike, *, verify: str = "size") -> Split:
 
 __all__ = [
     "FORMAT_VERSION",
+    "GENERATOR_VERSION",
     "Split",
     "TwoStageEntry",
     "SplitConfig",

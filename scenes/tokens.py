@@ -159,7 +159,8 @@ class Token:
 def ego_state_series(log: TrafficLog, vehicle: int) -> np.ndarray:
     """float64 [S, 8] states (`EGO_STATE_FIELDS`) of one vehicle over the whole log.
 
-    vx, ax are SUMO's longitudinal speed and acceleration; SUMO cars do not slip, so vy = 0;
+    vx, ax are the rear axle's logged speed and acceleration; it moves along its heading
+    (`traffic.tractrix_rear_axle`), so vy = 0;
     ay = v * yaw_rate (centripetal); yaw rate from central differences of the unwrapped yaw.
     NaN where the vehicle is not in the network.
     """

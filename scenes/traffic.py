@@ -1,8 +1,11 @@
 """Traffic from SUMO's own engine (libsumo): random trips, logged at 0.1 s.
 
 Every vehicle shares the NAVSIM ego box (`geometry.PACIFICA`), so any of them can be
-the ego of a token. Poses are converted on the way in: SUMO's front-bumper position and
-clockwise-from-north degrees become rear-axle x, y (m) and yaw (rad, CCW from +x).
+the ego of a token. Poses are converted on the way in: SUMO moves the front bumper, and
+the rear axle follows it 4.049 m behind as a tractrix (`tractrix_rear_axle`), so it moves
+along its own heading as a kinematic bicycle's does; logged are rear-axle x, y (m), yaw
+(rad, CCW from +x, rear axle -> front bumper), speed and acceleration. SUMO's
+clockwise-from-north angle only sets a vehicle's heading when it enters the network.
 """
 
 from __future__ import annotations
@@ -13,7 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scenes.geometry import PACIFICA, VehicleParams, front_bumper_to_rear_axle, yaw_from_sumo_angle
+from scenes.geometry import (
+    PACIFICA,
+    VehicleParams,
+    shift_along_heading,
+    wrap_angle,
+    yaw_from_sumo_angle,
+)
 
 # SUMO's min gap default for passenger cars (m); sumo.dlr.de/docs/Vehicle_Type_Parameter_Defaults
 _MIN_GAP_M = 2.5
@@ -26,7 +35,6 @@ class TrafficConfig:
     duration_s: simulated seconds (logged from t = step_s to duration_s).
     insert_rate_per_s: scheduled departures per second of simulated time (uniform spread).
     min_trip_m: random trips shorter than this (route length, m) are redrawn.
-    heading_window_m: yaw from the vehicle's own path over this distance (`path_heading`).
     accel, decel: the cars' SUMO acceleration and braking (m/s^2).
     turn_lateral_accel, turn_yaw_rate: junction lanes get a speed limit so that a car on
       them stays below this lateral acceleration (m/s^2) and yaw rate (rad/s).
@@ -38,8 +46,6 @@ class TrafficConfig:
     insert_rate_per_s: float = 1.0
     min_trip_m: float = 150.0
     max_route_tries: int = 20
-    # Heading from the chord of the travelled path over this distance (m); 0 = SUMO's angle.
-    heading_window_m: float = 8.0
     # The expert drives inside NAVSIM's comfort bounds (EPDMS.md HC table: lon accel
     # (-4.05, 2.40) m/s^2, lat accel 4.89 m/s^2, yaw rate 0.95 rad/s), with a margin.
     accel: float = 2.0
@@ -74,8 +80,8 @@ class TrafficLog:
       times        float64 [S]        simulation time after each step (s)
       valid        bool    [S, V]     the vehicle is in the network at that step
       pose         float64 [S, V, 3]  rear-axle x, y (m, map frame) and yaw (rad); NaN if invalid
-      speed        float64 [S, V]     longitudinal speed (m/s), NaN if invalid
-      accel        float64 [S, V]     longitudinal acceleration (m/s^2), NaN if invalid
+      speed        float64 [S, V]     rear-axle longitudinal speed (m/s), NaN if invalid
+      accel        float64 [S, V]     rear-axle longitudinal acceleration (m/s^2), NaN if invalid
       lane         int32   [S, V]     index into `lane_ids`, -1 if invalid
       light_state  uint8   [S, L]     SUMO link state characters (ord of 'r','y','G','g',...)
     Tables:
@@ -109,43 +115,91 @@ class TrafficLog:
         return i
 
 
-def path_heading(
-    front: np.ndarray, valid: np.ndarray, fallback: np.ndarray, window_m: float
-) -> np.ndarray:
-    """Yaw (rad) [S, V] from the direction of travel of each vehicle's front bumper.
+def tractrix_rear_axle(
+    front: np.ndarray, valid: np.ndarray, initial_yaw: np.ndarray, front_length: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rear axle that follows the front bumper's path as a towed axle does (a tractrix).
 
-    SUMO turns a vehicle's angle at once where a lane's shape has a corner (OSM polylines
-    have many), a yaw rate no car has. The heading here is the chord of the vehicle's own
-    path from `window_m` / 2 behind to `window_m` / 2 ahead in travelled distance, so it
-    turns over a few metres, as steering does. front: [S, V, 2] (m), valid: [S, V];
-    fallback: [S, V] yaw used where the vehicle has not yet moved `window_m` / 4.
+    SUMO moves a point (the front bumper) along lane shapes whose corners turn its angle at
+    once; a rear axle placed behind it along that angle, or along the front path's own
+    direction, slides sideways in turns, which no car (and no kinematic bicycle) does. Here
+    the rear axle stays `front_length` behind the front bumper and only moves towards it:
+    between two samples the front bumper moves on a straight segment, along which the angle
+    phi between the heading and the segment decays exactly as tan(phi / 2) * exp(-s / L)
+    (the tractrix of a line, L = front_length, s = distance moved). This is the limit of
+    `rear_k = front_k - L * unit(front_k - rear_{k-1})` for ever smaller steps.
+
+    front: [S, V, 2] front-bumper positions (m); valid: [S, V] bool; initial_yaw: [S, V]
+    (rad), read at each vehicle's first valid step of a stretch (the axle starts straight
+    behind the bumper, e.g. along SUMO's angle at departure). front_length: rear axle ->
+    front bumper (m).
+    Returns rear [S, V, 2] (m), yaw [S, V] (rad, rear axle -> front bumper) and rear_step
+    [S, V] (m), the distance the rear axle travelled along its path in the step ending
+    there (0 at a stretch's first step); NaN where not valid.
     """
-    out = np.where(valid, fallback, np.nan)
-    if window_m <= 0:
-        return out
-    half = window_m / 2.0
-    for vehicle in range(front.shape[1]):
-        steps = np.flatnonzero(valid[:, vehicle])
-        if len(steps) < 2:
-            continue
-        path = front[steps, vehicle]
-        travelled = np.concatenate(
-            [[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
-        )
-        # np.interp needs increasing sample points; stops repeat a distance, so nudge them.
-        key = travelled + 1e-9 * np.arange(len(travelled))
-        ahead = np.clip(travelled + half, 0.0, travelled[-1])
-        behind = np.clip(travelled - half, 0.0, travelled[-1])
-        chord = np.stack(
-            [
-                np.interp(ahead, key, path[:, i]) - np.interp(behind, key, path[:, i])
-                for i in (0, 1)
-            ],
-            axis=-1,
-        )
-        moved = np.linalg.norm(chord, axis=1) >= half / 2.0
-        out[steps[moved], vehicle] = np.arctan2(chord[moved, 1], chord[moved, 0])
-    return out
+    front = np.asarray(front, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    initial_yaw = np.asarray(initial_yaw, dtype=np.float64)
+    if front_length <= 0:
+        raise ValueError(f"front_length={front_length} must be > 0 (m)")
+    steps = front.shape[0]
+    yaw = np.full(valid.shape, np.nan)
+    rear_step = np.full(valid.shape, np.nan)
+    before = np.zeros(valid.shape[1:], dtype=bool)
+    for k in range(steps):
+        now = valid[k]
+        start = now & ~before
+        going = now & before
+        yaw[k, start] = initial_yaw[k, start]
+        rear_step[k, start] = 0.0
+        if going.any():
+            move = front[k, going] - front[k - 1, going]
+            s = np.hypot(move[:, 0], move[:, 1])
+            segment = np.arctan2(move[:, 1], move[:, 0])
+            # Angle of the heading off the segment's direction; the bumper pulls it in.
+            t0 = np.tan(0.5 * wrap_angle(yaw[k - 1, going] - segment))
+            t1 = t0 * np.exp(-s / front_length)
+            moved = s > 0.0
+            yaw[k, going] = np.where(
+                moved, wrap_angle(segment + 2.0 * np.arctan(t1)), yaw[k - 1, going]
+            )
+            # Rear arc length: integral of cos(phi) ds over the segment, in closed form.
+            rear_step[k, going] = s - front_length * np.log((1.0 + t0**2) / (1.0 + t1**2))
+        before = now
+    rear = shift_along_heading(front, np.where(valid, yaw, 0.0), -front_length)
+    rear[~valid] = np.nan
+    return rear, yaw, rear_step
+
+
+def rear_axle_motion(
+    sumo_speed: np.ndarray,
+    sumo_accel: np.ndarray,
+    front: np.ndarray,
+    valid: np.ndarray,
+    rear_step: np.ndarray,
+    step_s: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rear axle's longitudinal speed (m/s) and acceleration (m/s^2), both [S, V].
+
+    SUMO's speed is the front bumper's; in a turn the rear axle is slower (on a circle of
+    radius R by sqrt(R^2 - L^2) / R). Each step's speed is SUMO's scaled by the ratio of the
+    rear axle's to the front bumper's distance in that step (`tractrix_rear_axle`); the
+    acceleration is the backward difference of that speed, SUMO's own convention (SUMO's
+    acceleration where there is no earlier step). front: [S, V, 2] (m); valid: [S, V].
+    """
+    front_step = np.full(valid.shape, np.nan)
+    front_step[1:] = np.linalg.norm(front[1:] - front[:-1], axis=-1)
+    continuing = valid.copy()
+    continuing[0] = False
+    continuing[1:] &= valid[:-1]
+    # Below a millimetre the ratio is ill-conditioned and the speed is ~0 anyway.
+    ratio = np.ones(valid.shape)
+    ratio_ok = continuing & (front_step > 1e-3)
+    ratio[ratio_ok] = rear_step[ratio_ok] / front_step[ratio_ok]
+    speed = np.where(valid, sumo_speed * ratio, np.nan)
+    accel = np.where(valid, sumo_accel, np.nan)
+    accel[1:] = np.where(continuing[1:], (speed[1:] - speed[:-1]) / step_s, accel[1:])
+    return speed, accel
 
 
 def _start_sumo(network_path: str, config: TrafficConfig) -> None:
@@ -262,11 +316,31 @@ def _check_route(edges: Sequence[str], known: set[str]) -> None:
             )
 
 
+def turnarounds(edges: Sequence[str]) -> frozenset[tuple[str, str]]:
+    """(from edge, to edge) pairs joined only by U-turn links (SUMO direction 't'); needs a
+    running libsumo. A U-turn inside a junction bends the front bumper's path tighter than
+    the 4 m it leads the rear axle by, which a car cannot drive forwards."""
+    import libsumo
+
+    directions: dict[tuple[str, str], set[str]] = {}
+    for edge in edges:
+        for k in range(libsumo.edge.getLaneNumber(edge)):
+            for link in libsumo.lane.getLinks(f"{edge}_{k}"):
+                pair = (edge, link[0].rsplit("_", 1)[0])
+                directions.setdefault(pair, set()).add(link[6])
+    return frozenset(pair for pair, kinds in directions.items() if kinds == {"t"})
+
+
 def random_trips(edges: Sequence[str], config: TrafficConfig) -> list[Trip]:
-    """Seeded random origin-destination trips routed by SUMO (needs a running libsumo)."""
+    """Seeded random origin-destination trips routed by SUMO (needs a running libsumo).
+
+    Routes with a U-turn (`turnarounds`) are redrawn, as are routes shorter than
+    `config.min_trip_m`.
+    """
     import libsumo
 
     rng = np.random.default_rng(config.seed)
+    u_turns = turnarounds(edges)
     count = int(np.floor(config.duration_s * config.insert_rate_per_s))
     trips = []
     for i in range(count):
@@ -274,9 +348,13 @@ def random_trips(edges: Sequence[str], config: TrafficConfig) -> list[Trip]:
         for _ in range(config.max_route_tries):
             a, b = rng.choice(len(edges), size=2, replace=False)
             route = libsumo.simulation.findRoute(edges[a], edges[b], vType="car")
-            if len(route.edges) >= 2 and route.length >= config.min_trip_m:
-                trips.append(Trip(depart, tuple(route.edges)))
-                break
+            path = tuple(route.edges)
+            if len(path) < 2 or route.length < config.min_trip_m:
+                continue
+            if any(pair in u_turns for pair in zip(path[:-1], path[1:], strict=True)):
+                continue
+            trips.append(Trip(depart, path))
+            break
     return trips
 
 
@@ -373,9 +451,12 @@ def simulate(
                 for i in positions:
                     light_state[k, i] = ord(state[light_links[i][1]])
         valid = lane >= 0
-        yaw = path_heading(front, valid, yaw_from_sumo_angle(angle), config.heading_window_m)
-        pose[..., :2] = front_bumper_to_rear_axle(front, yaw, config.vehicle)
+        rear, yaw, rear_step = tractrix_rear_axle(
+            front, valid, yaw_from_sumo_angle(angle), config.vehicle.front_length
+        )
+        pose[..., :2] = rear
         pose[..., 2] = yaw
+        speed, accel = rear_axle_motion(speed, accel, front, valid, rear_step, config.step_s)
         routes = tuple(trip.edges for trip in trips)
     finally:
         libsumo.close()
@@ -396,4 +477,14 @@ def simulate(
     )
 
 
-__all__ = ["PACIFICA", "TrafficConfig", "TrafficLog", "Trip", "random_trips", "simulate"]
+__all__ = [
+    "PACIFICA",
+    "TrafficConfig",
+    "TrafficLog",
+    "Trip",
+    "random_trips",
+    "rear_axle_motion",
+    "simulate",
+    "tractrix_rear_axle",
+    "turnarounds",
+]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import time
@@ -14,7 +15,7 @@ import pytest
 
 from memory_bank import netgenerate
 from scenes.__main__ import main
-from scenes.dataset import SplitConfig, generate_split, open_split
+from scenes.dataset import GENERATOR_VERSION, SplitConfig, generate_split, open_split
 from scenes.observation import pixel_grid, render_observation
 from scenes.roadmap import RoadMap
 from scenes.tokens import TokenConfig, make_token
@@ -152,6 +153,23 @@ def test_same_seed_byte_identical(one_stage, network, tmp_path):
         progress=False,
     )
     assert _files(other)["ego_pose.npy"] != _files(one_stage)["ego_pose.npy"]
+
+
+def test_a_split_from_an_older_generator_is_made_again(network, one_stage, tmp_path):
+    # Same config, same network, but cut by generator 1 (rear axles that slide): a rerun
+    # replaces it with what this generator makes; the current version is reused as is.
+    stale = tmp_path / "stale"
+    shutil.copytree(one_stage, stale)
+    manifest = json.loads((stale / "manifest.json").read_text())
+    assert manifest["generator_version"] == GENERATOR_VERSION == 2
+    del manifest["generator_version"]
+    (stale / "manifest.json").write_text(json.dumps(manifest))
+    (stale / "ego_pose.npy").write_bytes(b"stale")
+    generate_split(network, ONE_STAGE, stale, progress=False)
+    assert _files(stale) == _files(one_stage)
+    marker = (stale / "manifest.json").stat().st_mtime_ns
+    generate_split(network, ONE_STAGE, stale, progress=False)
+    assert (stale / "manifest.json").stat().st_mtime_ns == marker
 
 
 def test_two_stage_groups(two_stage):

@@ -193,6 +193,36 @@ def test_car_driving_east_has_heading_zero(turns):
     np.testing.assert_allclose(dx, turns.speed[steps[1], vehicle] * 0.1, rtol=1e-6)
 
 
+def test_logged_rear_axles_move_along_their_heading(turns):
+    # The left and right turners at B1: the logged rear axle never slides sideways.
+    for vehicle in (1, 2):
+        steps = np.flatnonzero(turns.valid[:, vehicle])
+        pose = turns.pose[steps, vehicle]
+        velocity = (pose[2:, :2] - pose[:-2, :2]) / 0.2
+        moving = (np.linalg.norm(velocity, axis=1) > 1.0) & (steps[2:] - steps[:-2] == 2)
+        slip = wrap_angle(np.arctan2(velocity[:, 1], velocity[:, 0]) - pose[1:-1, 2])
+        assert moving.sum() > 100
+        assert np.abs(np.rad2deg(slip[moving])).max() < 2.0
+        # Its logged speed is the rear axle's own: the distance it travels per step (SUMO
+        # moves the bumper speed * 0.1 s per step, but for a few cm where lanes join).
+        travelled = np.linalg.norm(np.diff(pose[:, :2], axis=0), axis=1) / 0.1
+        np.testing.assert_allclose(turns.speed[steps[1:], vehicle], travelled, rtol=0.04)
+        assert np.median(np.abs(turns.speed[steps[1:], vehicle] - travelled)) < 1e-3
+
+
+def test_random_trips_make_no_u_turns(grid, traffic):
+    # netgenerate joins every edge to its reverse by a U-turn connection ...
+    import xml.etree.ElementTree as ET
+
+    turnarounds = [c for c in ET.parse(grid).getroot().iter("connection") if c.get("dir") == "t"]
+    assert len(turnarounds) > 10
+    # ... and no random trip takes one (grid edge "A1B1" runs back as "B1A1").
+    assert len(traffic.routes) > 10
+    for route in traffic.routes:
+        for a, b in zip(route[:-1], route[1:], strict=True):
+            assert b != a[2:] + a[:2], route
+
+
 def test_routes_that_leave_the_network_are_rejected(grid):
     with pytest.raises(ValueError, match="leaves the network"):
         simulate(grid, TrafficConfig(duration_s=1.0), [Trip(0.0, ("A1B1", "C0C1"))])
@@ -319,24 +349,100 @@ def test_perturbed_start_keeps_the_command(turns, roadmap):
         assert moved.command == base.command == LEFT
 
 
-def test_path_heading_by_hand():
-    from scenes.traffic import path_heading
+def _front_on_circle(radius: float, speed: float, seconds: float) -> np.ndarray:
+    """Front bumper [S, 1, 2] driving counter-clockwise on a circle about the origin from
+    (radius, 0) at `speed` (m/s), sampled every 0.1 s."""
+    angle = speed * np.arange(0.0, seconds, 0.1) / radius
+    return radius * np.stack([np.cos(angle), np.sin(angle)], axis=-1)[:, None, :]
 
-    # An L-shaped path: 20 m east, then 20 m north, 1 m per step.
-    east = np.stack([np.arange(0.0, 20.0), np.zeros(20)], axis=1)
-    north = np.stack([np.full(21, 20.0), np.arange(0.0, 21.0)], axis=1)
-    path = np.concatenate([east, north])[:, None, :]
-    valid = np.ones(path.shape[:2], dtype=bool)
-    yaw = path_heading(path, valid, np.full(valid.shape, 9.0), window_m=4.0)[:, 0]
-    np.testing.assert_allclose(yaw[:18], 0.0, atol=1e-12)  # >= 2 m before the corner
-    np.testing.assert_allclose(yaw[23:], np.pi / 2, atol=1e-12)  # >= 2 m after it
-    assert yaw[20] == pytest.approx(np.pi / 4)  # at the corner: the chord's direction
-    assert np.all(np.diff(yaw) >= -1e-12)  # turns monotonically, over 4 m instead of at once
-    # A car that has not moved keeps the fallback angle.
-    still = np.zeros((5, 1, 2))
-    np.testing.assert_array_equal(
-        path_heading(still, np.ones((5, 1), bool), np.ones((5, 1)), 4.0), 1.0
+
+def test_tractrix_rear_axle_on_a_circle():
+    from scenes.traffic import rear_axle_motion, tractrix_rear_axle
+
+    # Steady turn: the front bumper on a 9 m circle; the rear axle, 4.049 m behind, settles
+    # on the inner circle sqrt(R^2 - L^2) and moves along its own heading (no slip).
+    radius, speed, length = 9.0, 3.0, PACIFICA.front_length
+    front = _front_on_circle(radius, speed, 40.0)
+    valid = np.ones(front.shape[:2], dtype=bool)
+    start_yaw = np.full(valid.shape, np.pi / 2)  # the car arrives straight, tangent to it
+    rear, yaw, rear_step = tractrix_rear_axle(front, valid, start_yaw, length)
+    np.testing.assert_allclose(np.linalg.norm(front - rear, axis=-1), length, atol=1e-9)
+    np.testing.assert_allclose(rear[0, 0], [radius, -length], atol=1e-12)
+    settled = slice(200, -1)  # after 20 s (60 m, ~15 e-folds of the 4 m transient)
+    inner = np.sqrt(radius**2 - length**2)
+    np.testing.assert_allclose(np.linalg.norm(rear[settled, 0], axis=-1), inner, atol=1e-2)
+    velocity = (rear[2:, 0] - rear[:-2, 0]) / 0.2  # central differences, steps 1 .. S-2
+    slip = wrap_angle(np.arctan2(velocity[:, 1], velocity[:, 0]) - yaw[1:-1, 0])
+    assert np.abs(np.rad2deg(slip[200:])).max() < 0.5
+    assert np.abs(np.rad2deg(slip[20:])).max() < 2.0  # after the first 2 s of the turn
+    # The rear axle's speed is SUMO's times its share of the distance: v r / R on the circle.
+    sumo_speed = np.full(valid.shape, speed)
+    rear_speed, rear_accel = rear_axle_motion(
+        sumo_speed, np.zeros(valid.shape), front, valid, rear_step, 0.1
     )
+    np.testing.assert_allclose(rear_speed[settled, 0], speed * inner / radius, rtol=2e-3)
+    np.testing.assert_allclose(rear_accel[settled, 0], 0.0, atol=1e-2)
+    assert rear_speed[0, 0] == speed  # first step: no earlier one, SUMO's own value
+    with pytest.raises(ValueError, match="front_length"):
+        tractrix_rear_axle(front, valid, start_yaw, 0.0)
+
+
+def _stepwise_tractrix(front: np.ndarray, yaw0: float, length: float, substeps: int):
+    """Independent reference: `rear = p - L * unit(p - rear)` on the front path cut into
+    `substeps` straight pieces per sample; rear [S, 2], heading [S], rear path length [S]."""
+    rear = front[0] - length * np.array([np.cos(yaw0), np.sin(yaw0)])
+    rears, headings, travelled = [rear], [yaw0], [0.0]
+    total = 0.0
+    for a, b in zip(front[:-1], front[1:], strict=True):
+        for t in np.arange(1, substeps + 1) / substeps:
+            point = a + t * (b - a)
+            direction = (point - rear) / np.linalg.norm(point - rear)
+            new = point - length * direction
+            total += np.linalg.norm(new - rear)
+            rear = new
+        rears.append(rear)
+        headings.append(np.arctan2(direction[1], direction[0]))
+        travelled.append(total)
+    return np.array(rears), np.array(headings), np.array(travelled)
+
+
+def test_tractrix_matches_the_stepwise_rule_batched():
+    from scenes.traffic import tractrix_rear_axle
+
+    # Two vehicles, logged at different steps: a lane change into a right turn with a stop,
+    # and a zig-zag with sharp corners (as OSM lane shapes have), entering 5 steps later.
+    s = np.arange(60) * 0.8
+    first = np.stack([s, 1.6 * np.clip((s - 10.0) / 12.0, 0.0, 1.0)], axis=-1)
+    turn = s > 30.0
+    first[turn] = [30.0, 1.6] + 6.0 * np.stack(
+        [np.sin((s[turn] - 30.0) / 6.0), np.cos((s[turn] - 30.0) / 6.0) - 1.0], axis=-1
+    )
+    first[35:40] = first[35]  # stopped for 0.5 s
+    second = np.stack([s, 0.6 * (np.arange(60) % 4 == 0)], axis=-1) + [5.0, 20.0]
+    front = np.full((65, 2, 2), np.nan)
+    valid = np.zeros((65, 2), dtype=bool)
+    front[:60, 0], valid[:60, 0] = first, True
+    front[5:, 1], valid[5:, 1] = second, True
+    start = np.full(valid.shape, 0.1)
+    rear, yaw, rear_step = tractrix_rear_axle(front, valid, start, PACIFICA.front_length)
+    assert np.isnan(rear[60:, 0]).all() and np.isnan(yaw[:5, 1]).all()
+    for vehicle, steps in ((0, slice(0, 60)), (1, slice(5, 65))):
+        want_rear, want_yaw, want_path = _stepwise_tractrix(
+            front[steps, vehicle], 0.1, PACIFICA.front_length, 400
+        )
+        # The stepwise rule converges to the closed form as 1 / substeps (0.5 mm here).
+        np.testing.assert_allclose(rear[steps, vehicle], want_rear, atol=1.5e-3)
+        np.testing.assert_allclose(wrap_angle(yaw[steps, vehicle] - want_yaw), 0.0, atol=5e-4)
+        np.testing.assert_allclose(np.cumsum(rear_step[steps, vehicle]), want_path, atol=3e-3)
+        alone = tractrix_rear_axle(
+            front[steps, vehicle][:, None], valid[steps, vehicle][:, None],
+            start[steps, vehicle][:, None], PACIFICA.front_length,
+        )  # fmt: skip
+        np.testing.assert_array_equal(alone[0][:, 0], rear[steps, vehicle])
+    # The stopped car's rear axle stays put; the zig-zag's heading turns far less than its
+    # front path's corners (+-37 degrees).
+    np.testing.assert_array_equal(rear[36:40, 0], np.broadcast_to(rear[35, 0], (4, 2)))
+    assert np.abs(yaw[15:, 1]).max() < np.deg2rad(12.0)
 
 
 def test_turn_speed_limit_on_a_circle():
