@@ -483,6 +483,18 @@ def test_jit_equals_eager_call_and_batch_equals_single_calls(small):
             np.testing.assert_allclose(single_aux[key], eager_aux[key][b], rtol=1e-6, atol=1e-7)
 
 
+def test_op_by_op_run_equals_compiled(small):
+    # A true no-jit run: every primitive dispatched on its own, so nothing is fused.
+    params, state = small
+    S, V, X, mask = make_inputs(SMALL, seed=14)
+    compiled, _, compiled_aux = pe.apply(params, state, S, V, X, mask)
+    with jax.disable_jit():
+        eager, _, eager_aux = pe.apply(params, state, S, V, X, mask)
+    np.testing.assert_allclose(np.asarray(eager), np.asarray(compiled), rtol=1e-5, atol=1e-6)
+    for key in pe.AUX_KEYS:
+        np.testing.assert_allclose(eager_aux[key], compiled_aux[key], rtol=1e-5, atol=1e-7)
+
+
 def test_dropout_is_deterministic_per_rng(small):
     params, state = small
     S, V, X, mask = make_inputs(SMALL, seed=16)
