@@ -2,7 +2,8 @@
 retrofit, load_planner and the CLI.
 
 One module-scoped run of the tiny config (6 steps, checkpoints at 3 and 6) serves most
-tests; every other run reuses its compiled programs (same config, same process).
+tests; every other run reuses its compiled programs (same config, same process). The
+kill test runs `train/main.py` in subprocesses, SIGKILLed and resumed, against it.
 """
 
 from __future__ import annotations
@@ -11,13 +12,16 @@ import dataclasses
 import json
 import os
 import pathlib
+import signal
 import struct
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
 import optax
+import orbax.checkpoint as ocp
 import pytest
 
 from memory_bank import LaneGraph, MemoryBank, corrupt_priors, netgenerate
@@ -278,6 +282,130 @@ def test_resume_after_interruption_matches(run, data, config, tmp_path):
     # Row 4 of the resumed run averages step 4 alone (step 3 was in the lost window).
     np.testing.assert_allclose([rows[0]["loss"], rows[2]["loss"]],
                                [reference[0]["loss"], reference[2]["loss"]])
+
+
+# orbax names a step directory being written `<step>.orbax-checkpoint-tmp-<time>` and
+# renames it to `<step>` once complete.
+_UNFINISHED = ocp.path.step.TMP_DIR_SUFFIX
+
+
+def _checkpoint_listing(workdir):
+    """(complete steps, unfinished step directories) under `workdir/checkpoints`."""
+    directory = workdir / checkpoint.CHECKPOINT_DIR
+    names = os.listdir(directory) if directory.is_dir() else []
+    return (sorted(int(n) for n in names if n.isdigit()),
+            sorted(n for n in names if _UNFINISHED in n))  # fmt: skip
+
+
+def _kill_when(command, env, log_path, workdir, ready, *, timeout_s=300.0):
+    """Start `command` and SIGKILL it as soon as `ready(steps, unfinished)` holds for its
+    checkpoint listing. The listing is read again with the process stopped (SIGSTOP), so
+    the kill lands in exactly the state checked; if that state has passed, the process
+    goes on (SIGCONT) and the next one is awaited. Returns the listing at the kill."""
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while process.poll() is None and time.monotonic() < deadline:
+            if ready(*_checkpoint_listing(workdir)):
+                # Only this test reaps the child: until then its pid is its own.
+                os.kill(process.pid, signal.SIGSTOP)
+                # Wait until it has stopped (signals are delivered asynchronously).
+                _, status = os.waitpid(process.pid, os.WUNTRACED)
+                if not os.WIFSTOPPED(status):
+                    process.returncode = os.waitstatus_to_exitcode(status)
+                    break
+                listing = _checkpoint_listing(workdir)
+                if ready(*listing):
+                    process.kill()  # SIGKILL: no handler, no cleanup, no final save
+                    process.wait()
+                    assert process.returncode == -signal.SIGKILL
+                    return listing
+                os.kill(process.pid, signal.SIGCONT)
+            time.sleep(0.001)
+    finally:
+        if process.returncode is None and process.poll() is None:
+            process.kill()
+            process.wait()
+    pytest.fail(f"the run ended (returncode {process.returncode}) or timed out before it "
+                f"could be killed:\n{log_path.read_text()[-3000:]}")  # fmt: skip
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(run, data, config, tmp_path):
+    """`train/main.py` SIGKILLed inside a checkpoint write after its first complete
+    checkpoint, then the same command again, ends in the uninterrupted run's state with
+    each logged step once."""
+    workdir = tmp_path / "killed"
+    total = config.optim.total_steps
+    # A save every step (the arithmetic is the reference run's): the run is still
+    # training when its first checkpoint completes, and each later write is a chance to
+    # stop it inside one.
+    command = [
+        sys.executable, str(ROOT / "train/main.py"), "--config",
+        str(ROOT / "train/configs/tiny.py"), "--workdir", str(workdir), "--split",
+        str(data["split"]), "--bank", str(data["bank"]), "--quiet",
+        "--set", "checkpoint_every=1", "--set", f"keep_checkpoints={total}",
+    ]  # fmt: skip
+    # The rerun loads the first process's compiled programs from this cache.
+    env = dict(os.environ, PYTHONPATH=str(ROOT),
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")  # fmt: skip
+
+    # Killed while writing a checkpoint, with an earlier one complete (checked with the
+    # process stopped: a write whose rename has happened no longer counts).
+    killed, unfinished = _kill_when(command, env, tmp_path / "killed.log", workdir,
+                                    lambda steps, unfinished: bool(steps and unfinished))
+    assert killed and max(killed) < total, "the kill must come before the end"
+    (partial,) = unfinished
+    assert ocp.path.step.step_from_checkpoint_name(partial) == max(killed) + 1
+    assert checkpoint.read_config(workdir) == dataclasses.replace(
+        checkpoint.read_config(run[0]), checkpoint_every=1, keep_checkpoints=total)
+    # The unfinished directory is no checkpoint to orbax: the latest complete one is used.
+    manager = checkpoint.checkpoint_manager(workdir, create=False)
+    assert manager.all_steps() == killed
+    manager.close()
+
+    # The same command again runs to the end.
+    finished = subprocess.run(command, capture_output=True, text=True, env=env,
+                              timeout=300, check=False)  # fmt: skip
+    assert finished.returncode == 0, finished.stderr[-3000:]
+    assert f"step {total} in {workdir}" in finished.stdout
+    steps, unfinished = _checkpoint_listing(workdir)
+    assert steps == list(range(1, total + 1)) and unfinished == []  # partial write removed
+
+    _, state, step = load_state(workdir)
+    assert step == int(state.step) == total
+    reference = run[1].state
+    _assert_trees_equal(state.params, reference.params)
+    _assert_trees_equal(state.opt_state, reference.opt_state)
+    _assert_trees_equal(state.batch_stats, reference.batch_stats)
+
+    # Each logged step once, in order. A row averages the steps its process ran since
+    # the previous row: inside one process that is the reference run's row; a row right
+    # after a resume averages fewer steps, recomputed here from the checkpoint resumed.
+    rows = read_jsonl(workdir / "metrics.jsonl")
+    expected = read_jsonl(run[0] / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [r["step"] for r in expected] == [2, 4, 6]
+    header, *lines = (workdir / "metrics.csv").read_text().strip().splitlines()
+    assert header.startswith("step,") and [int(x.split(",")[0]) for x in lines] == [2, 4, 6]
+    built = experiment(checkpoint.read_config(run[0]))  # the reference run's programs
+    split = open_split(data["split"])
+    retriever = make_retriever(built.config.data, split, data["bank"])
+    starts = [0, max(killed)]
+    for row, want in zip(rows, expected, strict=True):
+        start = max(s for s in starts if s < row["step"])  # the process that logged it
+        if start > row["step"] - config.log_every:
+            _, resumed, _ = load_state(workdir, step=start)
+            window = []
+            for s in range(start, row["step"]):
+                indices = step_indices(TOKENS, built.config.data.batch_size,
+                                       seed=built.config.seed, step=s)  # fmt: skip
+                batch = parallel.shard_batch(build_batch(split, indices, retriever), built.mesh)
+                resumed, metrics = built.train_step(resumed, batch)
+                window.append(jax.device_get(metrics))
+            want = {"step": row["step"],
+                    **{k: float(np.mean([m[k] for m in window])) for k in window[0]}}
+        assert row == want, (row["step"], start)
 
 
 def test_workdir_of_another_config_is_refused(run, data, config):

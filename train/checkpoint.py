@@ -17,12 +17,16 @@ CHECKPOINT_DIR = "checkpoints"
 def checkpoint_manager(
     workdir: str | pathlib.Path, config: TrainConfig | None = None, *, create: bool = True
 ) -> ocp.CheckpointManager:
-    """The run's `CheckpointManager` (keeps `config.keep_checkpoints` steps; without a
-    config, for reading, it deletes nothing)."""
+    """The run's `CheckpointManager` (keeps `config.keep_checkpoints` steps and removes
+    unfinished step directories a killed run left; without a config, for reading, it
+    deletes nothing)."""
     directory = pathlib.Path(workdir).absolute() / CHECKPOINT_DIR
     options = ocp.CheckpointManagerOptions(
         max_to_keep=None if config is None else config.keep_checkpoints,
         create=create,
+        # A save writes `<step>.orbax-checkpoint-tmp-*` and renames it when complete: a
+        # run killed mid-write leaves that directory, which a resumed run deletes.
+        cleanup_tmp_directories=config is not None,
         # Synchronous saves: a run killed right after a save still has it on disk.
         enable_async_checkpointing=False,
     )
