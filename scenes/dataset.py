@@ -52,6 +52,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from memory_bank.bank import sha256_file
 from scenes.observation import ObservationConfig, pixel_grid, render_observation
 from scenes.roadmap import RoadMap
 from scenes.tokens import (
@@ -234,14 +235,6 @@ def select_tokens(log: TrafficLog, config: SplitConfig) -> list[_Spec]:
     return specs
 
 
-def _sha256(path: pathlib.Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _token_row(token: Token, spec: _Spec, observation: np.ndarray) -> dict[str, np.ndarray]:
     return {
         "observation": observation,
@@ -326,7 +319,7 @@ def generate_split(
     manifest_path = out / MANIFEST
     if manifest_path.exists():
         existing = json.loads(manifest_path.read_text())
-        same_network = existing.get("files", {}).get(NETWORK_FILE, {}).get("sha256") == _sha256(
+        same_network = existing.get("files", {}).get(NETWORK_FILE, {}).get("sha256") == sha256_file(
             path
         )
         same_args = existing.get("config_digest") == config.digest() and same_network
@@ -456,13 +449,13 @@ def _assemble(out, chunks, count, config, network_path, network_name, roadmap, l
         file = out / f"{name}.npy"
         array = np.load(file, mmap_mode="r", allow_pickle=False)
         files[f"{name}.npy"] = {
-            "sha256": _sha256(file),
+            "sha256": sha256_file(file),
             "shape": list(array.shape),
             "dtype": str(array.dtype),
             "bytes": file.stat().st_size,
         }
     files[NETWORK_FILE] = {
-        "sha256": _sha256(out / NETWORK_FILE),
+        "sha256": sha256_file(out / NETWORK_FILE),
         "bytes": (out / NETWORK_FILE).stat().st_size,
     }
     stage = np.load(out / "stage.npy", allow_pickle=False)
@@ -653,7 +646,7 @@ def open_split(directory: str | os.PathLike, *, verify: str = "size") -> Split:
                 f"split file {path} has {path.stat().st_size} bytes, manifest says "
                 f"{entry['bytes']} (truncated or replaced); regenerate the split"
             )
-        if verify == "full" and _sha256(path) != entry["sha256"]:
+        if verify == "full" and sha256_file(path) != entry["sha256"]:
             raise ValueError(f"split file {path} does not match its sha256 in the manifest")
         if file.endswith(".npy"):
             arrays[file[: -len(".npy")]] = np.load(path, mmap_mode="r", allow_pickle=False)
