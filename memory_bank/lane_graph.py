@@ -18,6 +18,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from memory_bank.networks import read_network
+
 # RETRIEVAL.md: SUMO shapes are sparse; resample so consecutive vertices are <= 1 m apart.
 MAX_VERTEX_SPACING = 1.0
 # SUMO's default lane width (m) when a lane has no ``width`` attribute (netconvert docs).
@@ -348,21 +350,18 @@ class LaneGraph:
         vehicle_class: str = "passenger",
         max_spacing: float = MAX_VERTEX_SPACING,
         grid_cell: float = DEFAULT_GRID_CELL,
+        root: ElementTree.Element | None = None,
     ) -> LaneGraph:
         """Read a SUMO ``.net.xml``: normal and junction-internal lanes that allow
         ``vehicle_class``; successors from ``<connection>`` (through ``via`` lanes).
+        ``root``: the file's element tree from ``networks.read_network``, when the caller
+        has parsed it already.
 
         Pedestrian crossings and walking areas are left out.
         """
         path = pathlib.Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"SUMO network not found: {path}")
-        try:
-            root = ElementTree.parse(path).getroot()
-        except ElementTree.ParseError as error:
-            raise ValueError(f"{path} is not a readable SUMO .net.xml: {error}") from error
-        if root.tag != "net":
-            raise ValueError(f"{path} is not a SUMO network (root element <{root.tag}>)")
+        if root is None:
+            root = read_network(path)
 
         junction_of: dict[str, str] = {}
         for junction in root.iter("junction"):

@@ -11,8 +11,34 @@ from __future__ import annotations
 import os
 import pathlib
 import subprocess
+import xml.etree.ElementTree as ElementTree
 
 _KINDS = ("grid", "spider", "rand")
+
+
+class NetworkNotFoundError(FileNotFoundError, ValueError):
+    """A SUMO network path that does not exist (caught as either exception type)."""
+
+
+def read_network(path: str | os.PathLike[str]) -> ElementTree.Element:
+    """Parse a SUMO ``.net.xml`` and return its ``<net>`` root element.
+
+    The one place a network file is opened, so the lane graph and the road map built on it
+    report a missing or foreign file the same way and can share one parse.
+    Raises NetworkNotFoundError for a missing file, ValueError for anything but a SUMO network.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise NetworkNotFoundError(
+            f"SUMO network {str(path)!r} does not exist; pass a .net.xml file"
+        )
+    try:
+        root = ElementTree.parse(path).getroot()
+    except ElementTree.ParseError as error:
+        raise ValueError(f"{path} is not a SUMO network (XML error: {error})") from None
+    if root.tag != "net":
+        raise ValueError(f"{path} is not a SUMO network (root element <{root.tag}>, not <net>)")
+    return root
 
 
 def sumo_home() -> pathlib.Path:

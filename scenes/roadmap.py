@@ -27,6 +27,7 @@ import shapely.ops
 from shapely import STRtree
 
 from memory_bank import LaneGraph
+from memory_bank.networks import read_network
 
 # Stop lines are drawn as a band this deep (m) at the end of a lane that meets a light or stop.
 STOP_LINE_DEPTH_M = 0.5
@@ -100,15 +101,8 @@ class RoadMap:
         Raises ValueError if the file does not exist or is not a SUMO network.
         """
         path = pathlib.Path(path)
-        if not path.is_file():
-            raise ValueError(f"SUMO network {str(path)!r} does not exist; pass a .net.xml file")
-        try:
-            root = ElementTree.parse(path).getroot()
-        except ElementTree.ParseError as error:
-            raise ValueError(f"{path} is not a SUMO network (XML error: {error})") from None
-        if root.tag != "net":
-            raise ValueError(f"{path} is not a SUMO network (root element <{root.tag}>, not <net>)")
-        graph = LaneGraph.from_sumo(path)
+        root = read_network(path)
+        graph = LaneGraph.from_sumo(path, root=root)
         if graph.num_lanes == 0:
             raise ValueError(f"{path} has no lanes open to passenger cars")
         return _build(graph, root)
