@@ -1,7 +1,8 @@
 """The whole PriorEye experiment on the embedded Berlin network, end to end.
 
     python -m eval.demo                 # the `demo` size: <= 20 minutes on 2 CPU cores
-    python -m eval.demo --size full     # every Table 5 configuration, 3 seeds (hours)
+    python -m eval.demo --size full     # every Table 5 configuration, 3 seeds (~1.5 h)
+    python -m eval.demo --size paper    # the same at the paper's planner scale (GPU)
 
 Stages, each cached so a rerun resumes where the last one stopped:
   1. the Berlin memory bank (street views every 5 m, frozen random-feature encoder);
@@ -9,7 +10,7 @@ Stages, each cached so a rerun resumes where the last one stopped:
   3. training: every configuration of the size, every seed (orbax checkpoints, resumable);
   4. evaluation: EPDMS under nominal, sensor and prior corruptions (records cached);
   5. the report: Tables 1, 3, 4, 5 as text, CSV, JSON and PNG, BEV figures of the best
-     and worst navhard scenes, printed and written under `runs/demo/report/` (stage wall
+     and worst navhard scenes, printed and written under `runs/<size>/report/` (stage wall
      times of every run appended to `timings.jsonl`).
 """
 
@@ -264,8 +265,9 @@ def parser() -> argparse.ArgumentParser:
         description="Bank, splits, training, EPDMS evaluation and report of the whole "
                     "experiment on the Berlin network (every stage cached; rerun to resume).",
     )
-    p.add_argument("--size", default="demo", choices=SIZES, help="demo (default) or full")
-    p.add_argument("--data", default=None, help="bank and splits (default data/<size>)")
+    p.add_argument("--size", default="demo", choices=SIZES, help="demo (default, <= 20 min), full (every Table 5 configuration, "
+                        "3 seeds, ~1.5 h) or paper (the paper's scale, for a GPU)")
+    p.add_argument("--data", default=None, help="bank and splits (default data/demo; data/paper for --size paper)")
     p.add_argument("--runs", default=None, help="checkpoints and report (default runs/<size>)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
@@ -274,7 +276,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     config = get_config(args.size)
-    data_dir = pathlib.Path(args.data or f"data/{config.size}")
+    data_dir = pathlib.Path(args.data or f"data/{config.data}")
     runs_dir = pathlib.Path(args.runs or f"runs/{config.size}")
     start = time.perf_counter()
     timings: dict[str, float] = {}

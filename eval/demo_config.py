@@ -1,8 +1,14 @@
-"""Sizes of the end-to-end demo (`python -m eval.demo`): `demo` (the default, <= 20 minutes
-on 2 CPU cores) and `full` (the documented larger setting: every configuration of the
-paper's tables with 3 seeds, hours on a CPU).
+"""Sizes of the end-to-end experiment (`python -m eval.demo --size ...`):
 
-Both run on the OSM Berlin network shipped with SUMO. Splits are different simulation
+- `demo` (the default): the four models Tables 1, 3 and 4 need plus P only, one seed,
+  500 steps; <= 20 minutes on 2 CPU cores.
+- `full`: every configuration of paper Table 5, seeds 0, 1 and 2 (mean and spread), on the
+  demo's data and planner size; about 1.5 hours on 2 CPU cores. Its seed-0 runs of the
+  demo's four models equal the demo's.
+- `paper`: the paper's LTF scale (D=256, 20k steps of batch 64) on 20k training tokens,
+  every configuration with 3 seeds; meant for a GPU or a multi-day CPU run.
+
+All run on the OSM Berlin network shipped with SUMO. Splits are different simulation
 seeds and time windows of the same city, as NAVSIM splits logs of the same cities:
 train / val (ablations, paper Table 5) / test (one-stage, navtest-like) / navhard
 (two-stage, navhard-like).
@@ -67,13 +73,16 @@ ABLATION_ROWS: tuple[tuple[str, str, ModelPlan], ...] = (
 class DemoConfig:
     """Everything the demo builds.
 
-    train_size: the size of `train/configs/*.py` (`tiny`, `demo`, `full`).
+    data: the name of its bank and splits (default folder `data/<data>`); sizes that share
+      the splits share the data.
+    train_size: the size of `train/configs/*.py` (`tiny`, `demo`, `paper`).
     train_steps: override of `optim.total_steps` (None: the config's own).
     models: configurations to train, each with every seed in `seeds`.
     eval_batch_size: fixed planner batch in evaluation (one compile per split).
     """
 
     size: str
+    data: str
     network: str
     splits: tuple[SplitPlan, ...]
     train_size: str
@@ -104,7 +113,7 @@ _DEMO_SPLITS = (
     SplitPlan("navhard", seed=2, tokens=24, window_s=(40.0, 120.0), two_stage=True,
               stage2_per_group=3),
 )
-_FULL_SPLITS = (
+_PAPER_SPLITS = (
     SplitPlan("train", seed=0, tokens=20_000, window_s=(20.0, 1800.0)),
     SplitPlan("val", seed=3, tokens=1_000, window_s=(20.0, 400.0)),
     SplitPlan("test", seed=1, tokens=2_000, window_s=(20.0, 600.0)),
@@ -113,16 +122,19 @@ _FULL_SPLITS = (
               stage2_per_group=12),
 )
 
-SIZES = ("demo", "full")
+SIZES = ("demo", "full", "paper")
+
+
+_ALL_MODELS = (BASELINE, PRIOREYE, C_ONLY, P_ONLY, PSI_ONLY, PHI_ONLY, GATE_PLAIN,
+               GATE_DISTANCE, GATE_COSINE, PROXIMITY)
 
 
 def get_config(size: str = "demo") -> DemoConfig:
-    """The demo's sizes. `demo`: the three models Tables 1, 3 and 4 need plus P only (Table
-    5's memory components), one seed, 500 steps at the planner's demo width. `full`: every
-    Table 5 configuration, seeds 0, 1, 2 (mean and spread), the planner's full size."""
+    """The experiment's sizes (see the module docstring)."""
     if size == "demo":
         return DemoConfig(
             size="demo",
+            data="demo",
             network="berlin",
             splits=_DEMO_SPLITS,
             train_size="demo",
@@ -133,11 +145,22 @@ def get_config(size: str = "demo") -> DemoConfig:
     if size == "full":
         return DemoConfig(
             size="full",
+            data="demo",
             network="berlin",
-            splits=_FULL_SPLITS,
-            train_size="full",
-            models=(BASELINE, PRIOREYE, C_ONLY, P_ONLY, PSI_ONLY, PHI_ONLY, GATE_PLAIN,
-                    GATE_DISTANCE, GATE_COSINE, PROXIMITY),
+            splits=_DEMO_SPLITS,
+            train_size="demo",
+            models=_ALL_MODELS,
+            seeds=(0, 1, 2),
+            train_steps=500,
+        )
+    if size == "paper":
+        return DemoConfig(
+            size="paper",
+            data="paper",
+            network="berlin",
+            splits=_PAPER_SPLITS,
+            train_size="paper",
+            models=_ALL_MODELS,
             seeds=(0, 1, 2),
         )
     raise ValueError(f"unknown demo size {size!r}; use one of {SIZES}")

@@ -14,10 +14,19 @@ def test_sizes_name_existing_configs_and_full_has_three_seeds():
             assert demo.train_config_path(model.config).is_file(), model.config
         assert {s.name for s in config.splits} == {"train", "val", "test", "navhard"}
         assert config.split("navhard").two_stage and not config.split("test").two_stage
+    demo_size = get_config("demo")
+    for name in ("full", "paper"):
+        full = get_config(name)
+        assert len(full.seeds) >= 3
+        # Every Table 5 configuration is trained in the full and paper settings.
+        assert {m for _, _, m in ABLATION_ROWS} <= set(full.models)
+    # `full` is the demo's experiment with every configuration and seed: same data, same
+    # training, so its seed-0 runs of the demo's models are the demo's.
     full = get_config("full")
-    assert len(full.seeds) >= 3
-    # Every Table 5 configuration is trained in the full setting.
-    assert {m for _, _, m in ABLATION_ROWS} <= set(full.models)
+    assert (full.data, full.splits, full.train_size, full.train_steps) == (
+        demo_size.data, demo_size.splits, demo_size.train_size, demo_size.train_steps)
+    assert set(demo_size.models) < set(full.models) and demo_size.seeds[0] in full.seeds
+    assert get_config("paper").data != demo_size.data
     with pytest.raises(ValueError, match="unknown demo size"):
         get_config("huge")
     with pytest.raises(ValueError, match="no split"):

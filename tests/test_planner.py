@@ -63,8 +63,8 @@ def test_baseline_and_prioreye_differ_only_by_the_module():
     assert _count(memory) == _count(reference.weights)
 
 
-def test_full_size_module_is_the_papers_713k():
-    config = load_file(str(ROOT / "train/configs/prioreye.py:full"))
+def test_paper_size_module_is_the_papers_713k():
+    config = load_file(str(ROOT / "train/configs/prioreye.py:paper"))
     assert config.planner.width == 256 and config.data.prior_dim == 768
     memory = _param_shapes(config)["params"]["memory"]
     assert _count(memory) == 713_664  # MODULE.md / paper: 713K

@@ -114,7 +114,7 @@ def _time_config(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--size", default="demo", choices=("tiny", "demo", "full"))
+    parser.add_argument("--size", default="demo", choices=("tiny", "demo", "paper"))
     parser.add_argument("--steps", type=int, default=10, help="timed steps per config")
     parser.add_argument("--tokens", type=int, default=128, help="tokens of the bench split")
     parser.add_argument("--fast-compile", action="store_true",

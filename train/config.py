@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-SIZES = ("tiny", "demo", "full")
+SIZES = ("tiny", "demo", "paper")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,7 +24,7 @@ def parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True,
                    help="config file, optionally with a size: train/configs/prioreye.py:tiny "
-                        "(sizes tiny, demo, full; default demo)")
+                        "(sizes tiny, demo, paper; default demo)")
     p.add_argument("--workdir", required=True,
                    help="run directory: config.json, checkpoints/, metrics.csv/.jsonl, "
                         "tensorboard/")

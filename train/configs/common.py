@@ -1,8 +1,8 @@
-"""Sizes shared by every experiment config: `tiny` (tests), `demo`, `full`.
+"""Sizes shared by every experiment config: `tiny` (tests), `demo`, `paper`.
 
 - tiny: a few-second run on 2 CPU cores; the shapes only, for tests.
 - demo: what `make demo` trains: D=128, a few minutes per model on 2 CPU cores.
-- full: the paper's LTF scale of the state tokens (D=256, 8 heads, K=16), 3 decoder
+- paper: the paper's LTF scale of the state tokens (D=256, 8 heads, K=16), 3 decoder
   layers, batch 64 and 20k steps; hours on a CPU, meant for a GPU or a long run. Train
   every configuration with at least 3 seeds (`--set seed=1`, ...) and report mean and spread.
 """
@@ -21,27 +21,27 @@ _PLANNER = {
     ),
     # Three stride-2 stages take the 64 px raster of `python -m scenes generate` to 8x8.
     "demo": PlannerConfig(width=128, encoder_channels=(32, 64, 128), decoder_layers=2),
-    "full": PlannerConfig(width=256, encoder_channels=(64, 128, 256), decoder_layers=3),
+    "paper": PlannerConfig(width=256, encoder_channels=(64, 128, 256), decoder_layers=3),
 }
 _MODULE = {
     "tiny": {"num_persistent": 4, "num_heads": 4},
     "demo": {},
-    "full": {},
+    "paper": {},
 }
 _DATA = {
     "tiny": DataConfig(batch_size=4, prefetch=0),
     "demo": DataConfig(batch_size=32, prefetch=2),
-    "full": DataConfig(batch_size=64, prefetch=4),
+    "paper": DataConfig(batch_size=64, prefetch=4),
 }
 _OPTIM = {
     "tiny": OptimConfig(learning_rate=1e-3, warmup_steps=2, total_steps=6),
     "demo": OptimConfig(learning_rate=5e-4, warmup_steps=50, total_steps=600),
-    "full": OptimConfig(learning_rate=1e-4, warmup_steps=500, total_steps=20_000),
+    "paper": OptimConfig(learning_rate=1e-4, warmup_steps=500, total_steps=20_000),
 }
 _SCHEDULE = {
     "tiny": dict(log_every=2, checkpoint_every=3, keep_checkpoints=5, fast_compile=True),
     "demo": dict(log_every=25, checkpoint_every=200, eval_every=200),
-    "full": dict(log_every=100, checkpoint_every=2000, eval_every=2000),
+    "paper": dict(log_every=100, checkpoint_every=2000, eval_every=2000),
 }
 
 

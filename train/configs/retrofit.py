@@ -1,7 +1,7 @@
 """Retrofit: add PriorEye to a trained baseline, freeze the baseline, train the module.
 
 Train the baseline first (train/configs/baseline.py, same size), then:
-Run: python train/main.py --config train/configs/retrofit.py[:tiny|demo|full] \
+Run: python train/main.py --config train/configs/retrofit.py[:tiny|demo|paper] \
        --workdir runs/retrofit --split data/splits/train --bank data/banks/berlin \
        --set retrofit.base_workdir=runs/baseline [--set retrofit.train_decoder=true]
 Only the module's parameters change (plus the decoder's with train_decoder); the encoder
