@@ -265,9 +265,11 @@ def parser() -> argparse.ArgumentParser:
         description="Bank, splits, training, EPDMS evaluation and report of the whole "
                     "experiment on the Berlin network (every stage cached; rerun to resume).",
     )
-    p.add_argument("--size", default="demo", choices=SIZES, help="demo (default, <= 20 min), full (every Table 5 configuration, "
+    p.add_argument("--size", default="demo", choices=SIZES,
+                   help="demo (default, <= 20 min), full (every Table 5 configuration, "
                         "3 seeds, ~1.5 h) or paper (the paper's scale, for a GPU)")
-    p.add_argument("--data", default=None, help="bank and splits (default data/demo; data/paper for --size paper)")
+    p.add_argument("--data", default=None,
+                   help="bank and splits (default data/demo; data/paper for --size paper)")
     p.add_argument("--runs", default=None, help="checkpoints and report (default runs/<size>)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p

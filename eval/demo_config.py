@@ -107,7 +107,10 @@ class DemoConfig:
 
 
 _DEMO_SPLITS = (
-    SplitPlan("train", seed=0, tokens=1200, window_s=(20.0, 200.0)),
+    # 3000 tokens over 10 minutes of traffic: with 1200 over 3 minutes, +PriorEye fitted
+    # the training split far better than the baseline (train ADE 1.19 vs 1.53 m) and the
+    # test split worse (1.71 vs 1.27 m): the priors name the place, which lets it memorise.
+    SplitPlan("train", seed=0, tokens=3000, window_s=(20.0, 600.0)),
     SplitPlan("val", seed=3, tokens=160, window_s=(20.0, 80.0)),
     SplitPlan("test", seed=1, tokens=160, window_s=(150.0, 210.0)),
     SplitPlan("navhard", seed=2, tokens=24, window_s=(40.0, 120.0), two_stage=True,

@@ -83,6 +83,26 @@ def test_planner_outputs_and_token_count():
     assert variables["params"]["position"].shape == (65, config.planner.width)  # 8x8 + ego
 
 
+def test_position_scale_multiplies_only_x_and_y():
+    config = load_file(str(ROOT / "train/configs/baseline.py:tiny"))
+    assert config.planner.position_scale == 10.0
+    # An old run's config.json without the field means TransFuser's plain regression.
+    plain = dataclasses.replace(config.planner, position_scale=1.0)
+    loaded = from_dict(TrainConfig, {k: v for k, v in to_dict(config).items() if k != "planner"}
+                       | {"planner": {k: v for k, v in to_dict(config)["planner"].items()
+                                      if k != "position_scale"}})  # fmt: skip
+    assert loaded.planner == plain
+    batch = example_batch(config, batch_size=2)
+    model = build_model(config)
+    variables = model.init(jax.random.PRNGKey(1), batch.observation, batch.ego_status, None)
+    scaled, _ = model.apply(variables, batch.observation, batch.ego_status, None)
+    unscaled, _ = build_model(dataclasses.replace(config, planner=plain)).apply(
+        variables, batch.observation, batch.ego_status, None)
+    np.testing.assert_allclose(scaled[..., :2], 10.0 * unscaled[..., :2], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(scaled[..., 2], unscaled[..., 2])
+    assert float(jnp.abs(unscaled[..., :2]).max()) > 0  # the check above is not 0 == 0
+
+
 def test_planner_bad_input_is_a_clear_error():
     config = load_file(str(ROOT / "train/configs/prioreye.py:tiny"))
     odd = dataclasses.replace(config, data=dataclasses.replace(config.data, image_shape=(72, 72)))

@@ -28,6 +28,9 @@ class PlannerConfig:
     tokens. decoder_layers / decoder_heads: the trajectory decoder. num_poses: 8 poses at
     0.5 s steps (NAVSIM, 4 s horizon). use_priors=False is the baseline; with True the
     memory augmentation module (hyper-parameters in `TrainConfig.module`) edits the tokens.
+    position_scale: metres per unit of the head's raw x, y output. Targets reach ~40 m while
+    the head starts near 0; a scale of ~10 m lets Adam's steps of ~learning-rate size reach
+    them in hundreds of steps instead of thousands (1.0: TransFuser's plain regression).
     """
 
     width: int = 256
@@ -39,6 +42,7 @@ class PlannerConfig:
     dropout: float = 0.1
     num_poses: int = 8
     use_priors: bool = True
+    position_scale: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,11 +17,18 @@ from train.config import DataConfig, OptimConfig, PlannerConfig, TrainConfig
 
 _PLANNER = {
     "tiny": PlannerConfig(
-        width=32, encoder_channels=(8, 16, 32), decoder_layers=1, decoder_heads=4, mlp_ratio=2
+        width=32, encoder_channels=(8, 16, 32), decoder_layers=1, decoder_heads=4, mlp_ratio=2,
+        position_scale=10.0,
     ),
     # Three stride-2 stages take the 64 px raster of `python -m scenes generate` to 8x8.
-    "demo": PlannerConfig(width=128, encoder_channels=(32, 64, 128), decoder_layers=2),
-    "paper": PlannerConfig(width=256, encoder_channels=(64, 128, 256), decoder_layers=3),
+    # x, y in units of 10 m: on the demo's 500 steps this took train ADE at step 100 from
+    # 11.5 m to 2.3 m and the baseline's test EPDMS from 49.1 to 62.6 (one seed).
+    "demo": PlannerConfig(
+        width=128, encoder_channels=(32, 64, 128), decoder_layers=2, position_scale=10.0
+    ),
+    "paper": PlannerConfig(
+        width=256, encoder_channels=(64, 128, 256), decoder_layers=3, position_scale=10.0
+    ),
 }
 _MODULE = {
     "tiny": {"num_persistent": 4, "num_heads": 4},

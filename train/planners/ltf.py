@@ -137,5 +137,6 @@ class LatentTransFuser(nn.Module):
         raw = nn.Dense(cfg.num_poses * 3, name="head_out")(hidden)
         raw = raw.reshape(raw.shape[0], cfg.num_poses, 3)
         heading = jnp.tanh(raw[..., 2:3]) * _HEADING_SCALE
-        poses = jnp.concatenate([raw[..., :2], heading], axis=-1)
+        position = raw[..., :2] * jnp.float32(cfg.position_scale)
+        poses = jnp.concatenate([position, heading], axis=-1)
         return poses, aux
