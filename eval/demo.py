@@ -17,6 +17,7 @@ Stages, each cached so a rerun resumes where the last one stopped:
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import pathlib
 import sys
@@ -72,8 +73,10 @@ def build_splits(
             insert_rate_per_s=plan.insert_rate_per_s,
             stage2_per_group=plan.stage2_per_group,
         )
-        cached = (target / "manifest.json").is_file()
+        manifest = target / "manifest.json"
+        before = manifest.stat().st_mtime_ns if manifest.is_file() else None
         generate_split(config.network, split_config, target, progress=not quiet)
+        cached = before is not None and manifest.stat().st_mtime_ns == before
         say(f"split {plan.name}: {'cached' if cached else 'generated'} in {target}")
         out[plan.name] = target
     return out
@@ -146,6 +149,26 @@ def evaluation_plan(config: DemoConfig) -> list[tuple[str, str, tuple[conditions
     return [p for p in plan if p[0] in labels]
 
 
+def split_key(directory: pathlib.Path) -> str:
+    """What a cached evaluation on a split depends on: its manifest (config, generator
+    version and every file's sha256)."""
+    return hashlib.sha256((directory / "manifest.json").read_bytes()).hexdigest()[:16]
+
+
+def model_key(workdir: pathlib.Path) -> str:
+    """What a cached evaluation of a trained model depends on: its config and its latest
+    checkpoint (step, file sizes and modification times)."""
+    digest = hashlib.sha256((workdir / "config.json").read_bytes())
+    steps = [p for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()]
+    latest = max(steps, key=lambda p: int(p.name))
+    digest.update(latest.name.encode())
+    for path in sorted(latest.rglob("*")):
+        if path.is_file():
+            stat = path.stat()
+            digest.update(f"{path.relative_to(latest)}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+    return digest.hexdigest()[:16]
+
+
 def _cache_name(label: str, seed: int, split: str, condition: str) -> str:
     return "__".join(report_files.safe_name(str(p)) for p in (label, seed, split, condition))
 
@@ -161,8 +184,12 @@ def evaluate_models(
 ) -> list[Evaluation]:
     """Stage 4: every evaluation of `evaluation_plan` for every seed, plus the PDM-Closed
     and human-log rows on test and navhard. Each record (and, for nominal runs, the plans
-    and per-token scores) is cached under `cache`; a rerun only computes what is missing."""
+    and per-token scores) is cached under `cache` with the keys of its split and model; a
+    rerun only computes what is missing or was made from another split or checkpoint."""
     from eval import runner
+
+    split_keys = {name: split_key(path) for name, path in splits.items()}
+    model_keys = {run: model_key(path) for run, path in workdirs.items()}
 
     cache.mkdir(parents=True, exist_ok=True)
     opened: dict[str, runner.ScoredSplit] = {}
@@ -173,8 +200,12 @@ def evaluate_models(
             opened[name] = runner.ScoredSplit.open(splits[name], name=name, progress=not quiet)
         return opened[name]
 
+    def key(label: str, seed: int, split: str) -> str:
+        return f"{split_keys[split]}/{model_keys.get((label, seed), 'reference')}"
+
     def save(record: Evaluation, rows, plans: np.ndarray | None) -> None:
         name = _cache_name(record.planner, record.seed, record.split, record.condition)
+        (cache / f"{name}.key").write_text(key(record.planner, record.seed, record.split))
         if plans is not None:
             np.save(cache / f"{name}.plans.npy", np.asarray(plans, np.float32),
                     allow_pickle=False)
@@ -183,8 +214,11 @@ def evaluate_models(
         (cache / f"{name}.json").write_text(json.dumps(record.to_json(), indent=1))
 
     def cached(label: str, seed: int, split: str, condition: str) -> Evaluation | None:
-        path = cache / f"{_cache_name(label, seed, split, condition)}.json"
-        return Evaluation.from_json(json.loads(path.read_text())) if path.is_file() else None
+        name = _cache_name(label, seed, split, condition)
+        path, stamp = cache / f"{name}.json", cache / f"{name}.key"
+        if not (path.is_file() and stamp.is_file()) or stamp.read_text() != key(label, seed, split):
+            return None
+        return Evaluation.from_json(json.loads(path.read_text()))
 
     records: list[Evaluation] = []
     for label, split_name, chosen in evaluation_plan(config):

@@ -61,9 +61,11 @@ from scenes.tokens import (
     FRAME_INTERVAL_S,
     Token,
     TokenConfig,
+    box_on_road,
     driven_lanes,
     ego_state_series,
     make_token,
+    perturbed_pose,
     token_window_valid,
 )
 from scenes.traffic import TrafficConfig, TrafficLog, simulate
@@ -74,7 +76,10 @@ FORMAT_VERSION = 1
 # Raised whenever the same config and network give other tokens (2: rear axles as the
 # tractrix of the front bumper, random trips without U-turns), so that a split cut by an
 # older generator is cut again instead of being reused.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
+# The oldest generator whose splits of each kind (one-stage, two-stage) are byte-identical
+# to this one's: 2 made the logged rear axle a tractrix; 3 keeps stage-2 starts on the road.
+_SAME_BYTES_SINCE = {False: 2, True: 3}
 MANIFEST = "manifest.json"
 NETWORK_FILE = "network.net.xml"
 _CHUNK = 128
@@ -190,8 +195,41 @@ def _frames(log: TrafficLog, config: SplitConfig, horizon_s: float) -> dict[int,
     return out
 
 
-def select_tokens(log: TrafficLog, config: SplitConfig) -> list[_Spec]:
-    """The split's tokens, drawn from the log with `config.seed` (deterministic)."""
+# Draws per stage-2 start before it falls back to the logged pose (speed change only).
+_STAGE2_DRAWS = 50
+
+
+def _stage2_perturbation(
+    log: TrafficLog,
+    roadmap: RoadMap | None,
+    vehicle: int,
+    t0: float,
+    config: SplitConfig,
+    rng: np.random.Generator,
+) -> tuple[float, float, float]:
+    """(lateral m, heading rad, relative speed) of one stage-2 start, uniform in +-range,
+    redrawn until the ego box at t0 + 3.5 s and t0 + 4 s is on the drivable area: a start
+    already off the road fails DAC whatever the planner does (a third of the draws did on
+    Berlin). Without a roadmap every draw is kept."""
+    logged = [log.pose[log.step_index(round(t0 + t, 6)), vehicle] for t in (3.5, 4.0)]
+    for _ in range(_STAGE2_DRAWS):
+        p = (
+            float(rng.uniform(-config.lateral_m, config.lateral_m)),
+            float(rng.uniform(-config.heading_rad, config.heading_rad)),
+            float(rng.uniform(-config.speed_rel, config.speed_rel)),
+        )
+        if roadmap is None or all(
+            box_on_road(roadmap, perturbed_pose(pose, p[0], p[1])) for pose in logged
+        ):
+            return p
+    return (0.0, 0.0, p[2])
+
+
+def select_tokens(
+    log: TrafficLog, config: SplitConfig, roadmap: RoadMap | None = None
+) -> list[_Spec]:
+    """The split's tokens, drawn from the log with `config.seed` (deterministic). Two-stage
+    starts are drawn on the drivable area of `roadmap` (see `_stage2_perturbation`)."""
     rng = np.random.default_rng([config.seed, 7])
     specs: list[_Spec] = []
     if not config.two_stage:
@@ -225,11 +263,7 @@ def select_tokens(log: TrafficLog, config: SplitConfig) -> list[_Spec]:
         entry = len(specs)
         specs.append(_Spec(vehicle, t0, entry - 1, 1, -1, False, (0.0, 0.0, 0.0)))
         for _ in range(config.stage2_per_group):
-            p = (
-                float(rng.uniform(-config.lateral_m, config.lateral_m)),
-                float(rng.uniform(-config.heading_rad, config.heading_rad)),
-                float(rng.uniform(-config.speed_rel, config.speed_rel)),
-            )
+            p = _stage2_perturbation(log, roadmap, vehicle, t0, config, rng)
             specs.append(_Spec(vehicle, t0 + 3.5, -1, 2, entry, True, p))
             specs.append(_Spec(vehicle, t0 + 4.0, len(specs) - 1, 2, entry, False, p))
     return specs
@@ -323,7 +357,8 @@ def generate_split(
             path
         )
         same_args = existing.get("config_digest") == config.digest() and same_network
-        current = existing.get("generator_version", 1) == GENERATOR_VERSION
+        version = existing.get("generator_version", 1)
+        current = _SAME_BYTES_SINCE[config.two_stage] <= version <= GENERATOR_VERSION
         if same_args and current and not overwrite:
             return out
         if not same_args and not overwrite:
@@ -333,7 +368,7 @@ def generate_split(
             )
     roadmap = RoadMap.from_sumo(path)
     log = simulate(path, config.traffic_config, progress=progress)
-    specs = select_tokens(log, config)
+    specs = select_tokens(log, config, roadmap)
     if len(specs) == 0:
         raise ValueError(
             f"split {config.split!r} has zero tokens: no vehicle is logged over a full token "

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from scenes.geometry import rear_axle_to_center, to_frame, wrap_angle
+from scenes.geometry import PACIFICA, box_corners, rear_axle_to_center, to_frame, wrap_angle
 from scenes.roadmap import RoadMap
 from scenes.traffic import TrafficLog
 
@@ -156,6 +156,23 @@ class Token:
 # ------------------------------------------------------------------------- derived states
 
 
+def perturbed_pose(pose: np.ndarray, lateral: float, dyaw: float) -> np.ndarray:
+    """float64 [3]: the rear-axle pose (x, y, yaw) moved `lateral` m to its left and turned
+    by `dyaw` rad (a stage-2 start)."""
+    out = np.array(pose[:3], dtype=np.float64)
+    out[:2] += lateral * np.array([-np.sin(out[2]), np.cos(out[2])])
+    out[2] = wrap_angle(out[2] + dyaw)
+    return out
+
+
+def box_on_road(roadmap: RoadMap, pose: np.ndarray) -> bool:
+    """Whether the ego box (Pacifica) at the rear-axle pose has its four corners and centre
+    on the drivable area (the points the scorer's DAC tests)."""
+    centre = rear_axle_to_center(np.asarray(pose[:2], np.float64), float(pose[2]))
+    corners = box_corners(centre, float(pose[2]), PACIFICA.length, PACIFICA.width)
+    return bool(roadmap.is_drivable(np.vstack([corners, centre[None]])).all())
+
+
 def ego_state_series(log: TrafficLog, vehicle: int) -> np.ndarray:
     """float64 [S, 8] states (`EGO_STATE_FIELDS`) of one vehicle over the whole log.
 
@@ -297,9 +314,7 @@ def make_token(
 
     lateral, dyaw, dspeed = (float(v) for v in perturbation)
     if lateral or dyaw or dspeed:
-        start = logged_pose.copy()
-        start[:2] += lateral * np.array([-np.sin(start[2]), np.cos(start[2])])
-        start[2] = wrap_angle(start[2] + dyaw)
+        start = perturbed_pose(logged_pose, lateral, dyaw)
         # Rigid move of the history onto the perturbed start; speeds scaled.
         history = ego_times <= 1e-9
         local = to_frame(ego[history, :3], logged_pose)

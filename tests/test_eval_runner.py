@@ -6,6 +6,7 @@ aggregations written out in the test."""
 
 import json
 import math
+import os
 import subprocess
 import sys
 import warnings
@@ -212,3 +213,36 @@ def test_planner_with_priors_needs_the_bank(world):
                             progress=False)
     with pytest.raises(ValueError, match="pass the memory bank"):
         runner.plan_split(world["planner"], world["test"], bank_dir=None)
+
+
+def test_demo_cache_keys_follow_the_split_and_the_checkpoint(world, tmp_path):
+    import shutil
+
+    from eval.demo import model_key, split_key
+
+    root = world["root"]
+    assert split_key(root / "test") == split_key(root / "test") != split_key(root / "hard")
+    # A regenerated split has another manifest (generator version, checksums): new key.
+    copy = tmp_path / "test"
+    shutil.copytree(root / "test", copy)
+    assert split_key(copy) == split_key(root / "test")
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["generator_version"] = 0
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    assert split_key(copy) != split_key(root / "test")
+    # A copy keeps its key; a checkpoint written again (a retrained model) gets a new one.
+    run = tmp_path / "run"
+    shutil.copytree(root / "run", run, copy_function=shutil.copy2)
+    before = model_key(run)
+    assert before == model_key(root / "run")
+    latest = max((p for p in (run / "checkpoints").iterdir() if p.name.isdigit()),
+                 key=lambda p: int(p.name))  # fmt: skip
+    written = next(p for p in sorted(latest.rglob("*")) if p.is_file())
+    stat = written.stat()
+    os.utime(written, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))
+    rewritten = model_key(run)
+    assert rewritten != before
+    # Another config (its config.json) is another model.
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "seed": config["seed"] + 1}))
+    assert model_key(run) not in (before, rewritten)

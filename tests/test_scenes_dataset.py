@@ -18,7 +18,7 @@ from scenes.__main__ import main
 from scenes.dataset import GENERATOR_VERSION, SplitConfig, generate_split, open_split
 from scenes.observation import pixel_grid, render_observation
 from scenes.roadmap import RoadMap
-from scenes.tokens import TokenConfig, make_token
+from scenes.tokens import TokenConfig, box_on_road, make_token, perturbed_pose
 from scenes.traffic import simulate
 from scenes.world import world_raster
 
@@ -161,7 +161,13 @@ def test_a_split_from_an_older_generator_is_made_again(network, one_stage, tmp_p
     stale = tmp_path / "stale"
     shutil.copytree(one_stage, stale)
     manifest = json.loads((stale / "manifest.json").read_text())
-    assert manifest["generator_version"] == GENERATOR_VERSION == 2
+    assert manifest["generator_version"] == GENERATOR_VERSION == 3
+    # Generator 3 changed two-stage splits only: a one-stage split of generator 2 is current.
+    manifest["generator_version"] = 2
+    (stale / "manifest.json").write_text(json.dumps(manifest))
+    marker = (stale / "manifest.json").stat().st_mtime_ns
+    generate_split(network, ONE_STAGE, stale, progress=False)
+    assert (stale / "manifest.json").stat().st_mtime_ns == marker
     del manifest["generator_version"]
     (stale / "manifest.json").write_text(json.dumps(manifest))
     (stale / "ego_pose.npy").write_bytes(b"stale")
@@ -344,3 +350,60 @@ def test_bev_plot(one_stage):
     assert len(ax.patches) >= agents + 1
     assert ax.collections[0].get_offsets().shape == (2, 2)  # only the valid priors
     plt.close(figure)
+
+
+def test_a_two_stage_split_of_generator_2_is_made_again(network, two_stage, tmp_path):
+    stale = tmp_path / "stale2"
+    shutil.copytree(two_stage, stale)
+    manifest = json.loads((stale / "manifest.json").read_text())
+    manifest["generator_version"] = 2  # its stage-2 starts were not checked against the road
+    (stale / "manifest.json").write_text(json.dumps(manifest))
+    (stale / "perturbation.npy").write_bytes(b"stale")
+    generate_split(network, TWO_STAGE, stale, progress=False)
+    assert _files(stale) == _files(two_stage)
+
+
+def test_box_on_road_by_hand(network):
+    roadmap = RoadMap.from_sumo(network)
+    lane = int(np.argmax(roadmap.graph.lane_length))
+    xy = roadmap.graph.centerline(lane)
+    mid = len(xy) // 2
+    yaw = float(np.arctan2(*(xy[mid + 1] - xy[mid - 1])[::-1]))
+    pose = np.array([*xy[mid], yaw])
+    assert box_on_road(roadmap, pose)
+    assert not box_on_road(roadmap, perturbed_pose(pose, 40.0, 0.0))  # a block away
+    np.testing.assert_allclose(
+        perturbed_pose(np.array([1.0, 2.0, np.pi / 2]), 3.0, 0.1), [-2.0, 2.0, np.pi / 2 + 0.1]
+    )
+
+
+def test_stage2_starts_are_on_the_road(network, tmp_path):
+    import shapely
+
+    # +-3 m lateral draws: on this grid's two-lane streets many would leave the road.
+    wide = SplitConfig(**{**TWO_STAGE.__dict__, "lateral_m": 3.0, "tokens": 4,
+                          "stage2_per_group": 3})  # fmt: skip
+    split = open_split(generate_split(network, wide, tmp_path / "wide", progress=False))
+    roadmap = split.roadmap()
+    drivable = shapely.union_all(
+        np.concatenate([roadmap.roadblock_polygons, roadmap.intersection_polygons]))
+    a = split.arrays
+    stage2 = np.flatnonzero(a["stage"] == 2)
+    assert len(stage2) == 4 * 3 * 2
+    binding = 0
+    for k in stage2:
+        pose, (lateral, dyaw, _) = a["ego_pose"][k], a["perturbation"][k]
+        assert abs(lateral) <= 3.0
+        # Independent check: the box's corners and centre lie in the union of the polygons.
+        from scenes.geometry import PACIFICA, box_corners, rear_axle_to_center
+
+        centre = rear_axle_to_center(pose[:2], pose[2])
+        points = np.vstack([box_corners(centre, pose[2], PACIFICA.length, PACIFICA.width),
+                            centre[None]])  # fmt: skip
+        assert shapely.contains_xy(drivable, points[:, 0], points[:, 1]).all(), k
+        # The logged pose it was moved from: 3 m to one side or the other leaves the road
+        # somewhere in this split, so the redrawing did bind.
+        logged = perturbed_pose(perturbed_pose(pose, 0.0, -dyaw), -lateral, 0.0)
+        binding += not all(box_on_road(roadmap, perturbed_pose(logged, side, 0.0))
+                           for side in (-3.0, 3.0))  # fmt: skip
+    assert binding > 0
