@@ -134,28 +134,20 @@ _ALL_MODELS = (BASELINE, PRIOREYE, C_ONLY, P_ONLY, PSI_ONLY, PHI_ONLY, GATE_PLAI
 
 def get_config(size: str = "demo") -> DemoConfig:
     """The experiment's sizes (see the module docstring)."""
+    demo = DemoConfig(
+        size="demo",
+        data="demo",
+        network="berlin",
+        splits=_DEMO_SPLITS,
+        train_size="demo",
+        models=(BASELINE, PRIOREYE, C_ONLY, P_ONLY),
+        seeds=(0,),
+        train_steps=500,
+    )
     if size == "demo":
-        return DemoConfig(
-            size="demo",
-            data="demo",
-            network="berlin",
-            splits=_DEMO_SPLITS,
-            train_size="demo",
-            models=(BASELINE, PRIOREYE, C_ONLY, P_ONLY),
-            seeds=(0,),
-            train_steps=500,
-        )
-    if size == "full":
-        return DemoConfig(
-            size="full",
-            data="demo",
-            network="berlin",
-            splits=_DEMO_SPLITS,
-            train_size="demo",
-            models=_ALL_MODELS,
-            seeds=(0, 1, 2),
-            train_steps=500,
-        )
+        return demo
+    if size == "full":  # the demo's experiment with every configuration and three seeds
+        return dataclasses.replace(demo, size="full", models=_ALL_MODELS, seeds=(0, 1, 2))
     if size == "paper":
         return DemoConfig(
             size="paper",
