@@ -46,11 +46,9 @@ def build_bank(config: DemoConfig, data_dir: pathlib.Path, *, quiet: bool) -> pa
     if (bank / "manifest.json").is_file():
         say(f"bank: cached in {bank}")
         return bank
-    from scenes.__main__ import main as scenes_main
+    from scenes.street_view import build_bank as build_street_view_bank
 
-    argv = ["build-bank", "--network", config.network, "--out", str(bank)]
-    if scenes_main(argv + (["--quiet"] if quiet else [])) != 0:
-        raise RuntimeError(f"building the memory bank failed: python -m scenes {' '.join(argv)}")
+    build_street_view_bank(config.network, bank, progress=not quiet)
     return bank
 
 

@@ -39,33 +39,25 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _build_bank(args: argparse.Namespace) -> int:
-    from memory_bank import LaneGraph
-    from memory_bank.bank import Imperfections, MemoryBank
-    from scenes.encoder import make_encoder
-    from scenes.street_view import make_renderer
+    from memory_bank.bank import Imperfections
+    from scenes.street_view import build_bank
 
-    path, name = resolve_network(args.network)
-    graph = LaneGraph.from_sumo(path)
-    render = make_renderer(graph, path, size=args.size, drift=args.drift, seed=args.seed)
-    encode = make_encoder()
-    MemoryBank.build(
-        graph,
-        encode,
-        render,
+    name = resolve_network(args.network)[1]
+    build_bank(
+        args.network,
+        args.out,
         spacing=args.spacing,
-        batch_size=args.batch_size,
+        size=args.size,
+        drift=args.drift,
         dtype=args.dtype,
+        batch_size=args.batch_size,
         imperfections=Imperfections(
             missing_rate=args.missing_rate,
             duplicate_rate=args.duplicate_rate,
             position_noise=args.position_noise,
             seed=args.seed,
         ),
-        encoder_name=encode.name,
-        renderer_name=render.name,
-        map_name=name,
-        network=str(args.network),
-        directory=args.out,
+        seed=args.seed,
         overwrite=args.overwrite,
         progress=not args.quiet,
     )

@@ -154,3 +154,52 @@ def make_renderer(
 
 
 __all__ = ["RENDERER_VERSION", "StreetViewConfig", "ground_rays", "make_renderer"]
+
+
+def build_bank(
+    network: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    spacing: float = 5.0,
+    size: int = 64,
+    drift: float = 0.1,
+    dim: int | None = None,
+    dtype: str = "float32",
+    batch_size: int = 256,
+    imperfections: object = None,
+    seed: int = 0,
+    overwrite: bool = False,
+    progress: bool = True,
+):
+    """The street-view memory bank of a network (`python -m scenes build-bank`): a view
+    rendered at every node (every `spacing` m along every lane), encoded by the frozen
+    random-feature encoder (`dim`: its width, default 768), written to `out` (resumable).
+
+    network: "berlin" or a .net.xml path. imperfections: `memory_bank.bank.Imperfections`
+    (default none). Returns the opened `memory_bank.MemoryBank`.
+    """
+    from memory_bank import LaneGraph
+    from memory_bank.bank import Imperfections, MemoryBank
+    from scenes.dataset import resolve_network
+    from scenes.encoder import make_encoder
+
+    path, name = resolve_network(network)
+    graph = LaneGraph.from_sumo(path)
+    render = make_renderer(graph, path, size=size, drift=drift, seed=seed)
+    encode = make_encoder() if dim is None else make_encoder(dim=dim)
+    return MemoryBank.build(
+        graph,
+        encode,
+        render,
+        spacing=spacing,
+        batch_size=batch_size,
+        dtype=dtype,
+        imperfections=imperfections if imperfections is not None else Imperfections(),
+        encoder_name=encode.name,
+        renderer_name=render.name,
+        map_name=name,
+        network=str(network),
+        directory=out,
+        overwrite=overwrite,
+        progress=progress,
+    )

@@ -24,13 +24,11 @@ import optax
 import orbax.checkpoint as ocp
 import pytest
 
-from memory_bank import LaneGraph, MemoryBank, corrupt_priors, netgenerate
-from memory_bank.bank import Imperfections
+from memory_bank import corrupt_priors, netgenerate
 from scenes import corruptions
 from scenes.dataset import SplitConfig, generate_split, open_split
-from scenes.encoder import make_encoder
 from scenes.observation import ObservationConfig
-from scenes.street_view import make_renderer
+from scenes.street_view import build_bank
 from train import checkpoint, parallel
 from train.config import load_file, override
 from train.experiment import experiment, load_state
@@ -55,14 +53,7 @@ def data(tmp_path_factory):
         max_agents=8, observation=ObservationConfig(size=64),
     )  # fmt: skip
     generate_split(net, split_config, root / "split", progress=False)
-    graph = LaneGraph.from_sumo(net)
-    encode = make_encoder(dim=PRIOR_DIM)
-    render = make_renderer(graph, net, size=32, drift=0.1, seed=0)
-    MemoryBank.build(
-        graph, encode, render, spacing=5.0, batch_size=256, dtype="float32",
-        imperfections=Imperfections(), encoder_name=encode.name, renderer_name=render.name,
-        map_name="grid", directory=root / "bank", progress=False,
-    )  # fmt: skip
+    build_bank(net, root / "bank", size=32, dim=PRIOR_DIM, progress=False)
     return {"split": root / "split", "bank": root / "bank", "root": root}
 
 

@@ -36,23 +36,14 @@ def _matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
 
 
 def _data(root: pathlib.Path, tokens: int) -> tuple[pathlib.Path, pathlib.Path]:
-    from memory_bank import LaneGraph, MemoryBank, netgenerate
-    from memory_bank.bank import Imperfections
+    from memory_bank import netgenerate
     from scenes.dataset import SplitConfig, generate_split
-    from scenes.encoder import make_encoder
-    from scenes.street_view import make_renderer
+    from scenes.street_view import build_bank
 
     net = netgenerate(root, "grid", grid_number=4, grid_length=100)
     split = SplitConfig(split="bench", seed=0, tokens=tokens, window_s=(10.0, 60.0))
     generate_split(net, split, root / "split", progress=False)
-    graph = LaneGraph.from_sumo(net)
-    encode = make_encoder()
-    render = make_renderer(graph, net, size=32, drift=0.1, seed=0)
-    MemoryBank.build(
-        graph, encode, render, spacing=5.0, batch_size=256, dtype="float32",
-        imperfections=Imperfections(), encoder_name=encode.name, renderer_name=render.name,
-        map_name="grid", directory=root / "bank", progress=False,
-    )  # fmt: skip
+    build_bank(net, root / "bank", size=32, progress=False)
     return root / "split", root / "bank"
 
 
