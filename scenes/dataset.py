@@ -73,12 +73,12 @@ from scenes.world import world_raster
 
 FORMAT = "prioreye-scenes-split"
 FORMAT_VERSION = 1
-# Raised whenever the same config and network give other tokens (2: rear axles as the
-# tractrix of the front bumper, random trips without U-turns), so that a split cut by an
-# older generator is cut again instead of being reused.
+# Raised whenever the same config and network give other tokens, so that a split cut by an
+# older generator is cut again instead of being reused: 2 made the logged rear axle the
+# tractrix of the front bumper (and random trips take no U-turns); 3 keeps stage-2 starts on
+# the road. _SAME_BYTES_SINCE: the oldest generator whose splits of each kind (one-stage,
+# two-stage) are byte-identical to this one's.
 GENERATOR_VERSION = 3
-# The oldest generator whose splits of each kind (one-stage, two-stage) are byte-identical
-# to this one's: 2 made the logged rear axle a tractrix; 3 keeps stage-2 starts on the road.
 _SAME_BYTES_SINCE = {False: 2, True: 3}
 MANIFEST = "manifest.json"
 NETWORK_FILE = "network.net.xml"
@@ -200,18 +200,15 @@ _STAGE2_DRAWS = 50
 
 
 def _stage2_perturbation(
-    log: TrafficLog,
+    logged: list[np.ndarray],
     roadmap: RoadMap | None,
-    vehicle: int,
-    t0: float,
     config: SplitConfig,
     rng: np.random.Generator,
 ) -> tuple[float, float, float]:
     """(lateral m, heading rad, relative speed) of one stage-2 start, uniform in +-range,
-    redrawn until the ego box at t0 + 3.5 s and t0 + 4 s is on the drivable area: a start
-    already off the road fails DAC whatever the planner does (a third of the draws did on
-    Berlin). Without a roadmap every draw is kept."""
-    logged = [log.pose[log.step_index(round(t0 + t, 6)), vehicle] for t in (3.5, 4.0)]
+    redrawn until the ego box at each `logged` pose (t0 + 3.5 s and t0 + 4 s) moved by it
+    is on the drivable area: a start already off the road fails DAC whatever the planner
+    does (a third of the draws did on Berlin). Without a roadmap every draw is kept."""
     for _ in range(_STAGE2_DRAWS):
         p = (
             float(rng.uniform(-config.lateral_m, config.lateral_m)),
@@ -262,8 +259,10 @@ def select_tokens(
         specs.append(_Spec(vehicle, t0 - FRAME_INTERVAL_S, -1, 1, -1, True, (0.0, 0.0, 0.0)))
         entry = len(specs)
         specs.append(_Spec(vehicle, t0, entry - 1, 1, -1, False, (0.0, 0.0, 0.0)))
+        # The logged rear-axle poses of the stage-2 predecessor and token.
+        logged = [log.pose[log.step_index(round(t0 + t, 6)), vehicle] for t in (3.5, 4.0)]
         for _ in range(config.stage2_per_group):
-            p = _stage2_perturbation(log, roadmap, vehicle, t0, config, rng)
+            p = _stage2_perturbation(logged, roadmap, config, rng)
             specs.append(_Spec(vehicle, t0 + 3.5, -1, 2, entry, True, p))
             specs.append(_Spec(vehicle, t0 + 4.0, len(specs) - 1, 2, entry, False, p))
     return specs
