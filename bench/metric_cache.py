@@ -46,7 +46,7 @@ from eval import metric_cache, runner  # noqa: E402
 from eval.filters import constant_velocity_plans  # noqa: E402
 from eval.scoring import score_candidates  # noqa: E402
 from roads import netgenerate  # noqa: E402
-from scenes.dataset import SplitConfig, generate_split  # noqa: E402
+from scenes.generate import SplitConfig, generate_split  # noqa: E402
 
 TARGET_TOKENS_PER_SECOND = 100.0  # the project's scorer target, per core (BENCHMARKS.md)
 

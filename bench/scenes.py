@@ -71,8 +71,8 @@ def main() -> None:
 
     from roads import LaneGraph, berlin_network
     from roads.roadmap import RoadMap
-    from scenes.dataset import SplitConfig, generate_split
     from scenes.encoder import make_encoder
+    from scenes.generate import SplitConfig, generate_split
     from scenes.observation import ObservationConfig, pixel_grid, render_observation
     from scenes.street_view import make_renderer
     from scenes.tokens import (

@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as cache:
         os.environ["PRIOREYE_CACHE"] = cache
         from memory_bank import MemoryBank
-        from scenes.dataset import open_split
+        from scenes.split import open_split
 
         opens = {
             "bank": (args.bank, lambda v: MemoryBank.load(args.bank, verify=v), "size", "full"),

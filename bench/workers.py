@@ -31,7 +31,7 @@ from cluster import IN_PROCESS, WorkerOptions, map_tasks  # noqa: E402
 from eval import runner  # noqa: E402
 from eval.report import PDM_CLOSED  # noqa: E402
 from roads import netgenerate  # noqa: E402
-from scenes.dataset import SplitConfig, generate_split  # noqa: E402
+from scenes.generate import SplitConfig, generate_split  # noqa: E402
 from scenes.street_view import build_bank  # noqa: E402
 
 

@@ -4,7 +4,7 @@ One entry per (planner label, seed, split name, condition name), in one folder:
 
     <name>.json         the `report.Evaluation` record
     <name>.key          what it was computed from: `<split key>/<run key>` (the split's
-                        `scenes.dataset.split_key`, the run's `train.workdir.run_key`, or
+                        `scenes.split.split_key`, the run's `train.workdir.run_key`, or
                         `reference` for PDM-Closed and the human log)
     <name>.plans.npy    float32 [T, 8, 3] nominal plans (nominal entries only)
     <name>.scores.npy   float64 [T] per-token EPDMS, NaN where invalid (nominal entries only)
@@ -24,7 +24,7 @@ import numpy as np
 
 from eval.report import Evaluation, safe_name
 from eval.scoring import TokenScore
-from scenes.dataset import split_key
+from scenes.split import split_key
 from train.workdir import run_key
 
 REFERENCE = "reference"

@@ -47,7 +47,7 @@ from eval.demo_config import (
 from eval.report import HUMAN_LOG, PDM_CLOSED, Evaluation
 from folders import MANIFEST
 from memory_bank.bank import is_bank_folder
-from scenes.dataset import split_key
+from scenes.split import split_key
 from train import workdir as train_workdir
 from train.configs import config_path
 
@@ -84,7 +84,8 @@ def build_splits(
     go to `splits/generated/<name>`, the filtered split the experiment uses to
     `splits/<name>` (cached by the source's manifest and the filter)."""
     from eval.filters import filter_split
-    from scenes.dataset import SplitConfig, generate_split, open_split
+    from scenes.generate import SplitConfig, generate_split
+    from scenes.split import open_split
 
     out = {}
     for plan in config.splits:
@@ -356,7 +357,7 @@ def scene_figures(
     """BEV figures of the best and worst navhard stage-1 scenes of LTF + PriorEye (first
     seed), with the baseline's, PriorEye's and the human plans."""
     from eval import plots
-    from scenes.dataset import open_split
+    from scenes.split import open_split
 
     seed, name = config.seeds[0], "navhard"
     store = EvaluationCache(cache)

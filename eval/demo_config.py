@@ -31,7 +31,7 @@ from train import configs
 
 @dataclasses.dataclass(frozen=True)
 class SplitPlan:
-    """One split to generate (`scenes.dataset.SplitConfig` fields of the same names)."""
+    """One split to generate (`scenes.generate.SplitConfig` fields of the same names)."""
 
     name: str
     seed: int

@@ -32,8 +32,9 @@ import numpy as np
 from eval import adapter
 from eval.metric_cache import MetricCache, find_metric_cache
 from eval.scoring import epdms, pdms, prepare_token, score_tokens
+from folders import MANIFEST
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES
-from scenes.dataset import MANIFEST, Split, open_split
+from scenes.split import Split, open_split
 from scenes.subset import write_subset
 
 # Reasons, in the order they are checked and listed.

@@ -129,7 +129,7 @@ def cache_key(split_dir: str | os.PathLike, config: ScoringConfig) -> dict:
 def _opened(directory: str, mtime_ns: int, verify: bool = True) -> tuple[Any, Any]:
     """(split, roadmap) of a split directory, once per worker process (keyed by the
     manifest's mtime, so a regenerated split is read again)."""
-    from scenes.dataset import open_split
+    from scenes.split import open_split
 
     split = open_split(directory, verify="full" if verify else "size")
     return split, split.roadmap()
@@ -387,7 +387,7 @@ def build_metric_cache(
     (the same bytes). ValueError before any work for a split that is not a finished split,
     FolderBusyError when another process writes the same cache.
     """
-    from scenes.dataset import open_split
+    from scenes.split import open_split
 
     split_dir = pathlib.Path(split_dir)
     out = pathlib.Path(out) if out is not None else default_location(split_dir)

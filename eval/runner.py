@@ -58,7 +58,7 @@ DEFAULT_BATCH_SIZE = 32
 class ScoredSplit:
     """An open split with its scorer inputs, built once and shared by every planner.
 
-    split: `scenes.dataset.Split`. name: a short name for tables (the directory name).
+    split: `scenes.split.Split`. name: a short name for tables (the directory name).
     scenes: the scorer's Scene of each token (index order; empty when the references come
       from a metric cache). prepared: the scorer's planner-independent part of each token
       (PDM-Closed reference and human log, simulated once and shared by every planner), a
@@ -108,7 +108,7 @@ class ScoredSplit:
         cache if an explicitly given `metric_cache` is missing, damaged or stale (without
         `build_metric_cache`).
         """
-        from scenes.dataset import open_split
+        from scenes.split import open_split
 
         directory = pathlib.Path(directory)
         if not directory.is_dir():

@@ -43,6 +43,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from folders import MANIFEST, sha256_file
 from interop.navsim_scenes import load_synthetic_scenes, read_two_stage_mapping, synthetic_frames
 from interop.nuplan_map import (
     MAP_VERSION,
@@ -53,26 +54,25 @@ from interop.nuplan_map import (
     read_roadmap,
     write_gpkg,
 )
-from memory_bank.bank import sha256_file
 from roads.geometry import from_frame, to_frame, wrap_angle
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES, HISTORY_FRAMES
 from roads.roadmap import RoadMap
-from scenes.dataset import _TOKEN_ARRAYS as TOKEN_ARRAYS  # the split's dtypes, one definition
-from scenes.dataset import (
+from scenes.observation import ObservationConfig, pixel_grid, render_observation
+from scenes.split import (
     FORMAT,
     FORMAT_VERSION,
-    MANIFEST,
+    RAGGED_ARRAYS,
+    TOKEN_ARRAYS,
     Split,
     array_fields,
     command_counts,
     open_split,
 )
-from scenes.observation import ObservationConfig, pixel_grid, render_observation
 from scenes.tokens import Token
 from scenes.world import world_raster
 
 EXTRA_KEY = "prioreye"
-# Readers of a split's GeoPackage map (scenes.dataset.Split.roadmap calls them): our own
+# Readers of a split's GeoPackage map (scenes.split.Split.roadmap calls them): our own
 # logs name SUMO lanes ("source" ids), NAVSIM's name nuPlan ids.
 MAP_READERS = {
     "source": "interop.nuplan_map:read_source_roadmap",
@@ -853,7 +853,7 @@ def _write_split(
     overwrite: bool,
     progress: bool,
 ) -> Split:
-    """Write tokens as a split directory (the layout of ``scenes.dataset``)."""
+    """Write tokens as a split directory (the layout of ``scenes.split``)."""
     if overwrite and (out / MANIFEST).exists():
         shutil.rmtree(out)  # only a split is replaced, never another folder
     out.mkdir(parents=True, exist_ok=True)
@@ -906,9 +906,9 @@ def _write_split(
     files = {}
     for key, dtype in TOKEN_ARRAYS.items():
         np.save(out / f"{key}.npy", np.stack(arrays[key]).astype(dtype), allow_pickle=False)
-    for key, stem in (("route_lanes", "route_lane"), ("route_roadblocks", "route_roadblock")):
+    for key, offsets_name in RAGGED_ARRAYS.items():
         offsets = np.concatenate([[0], np.cumsum([len(r) for r in ragged[key]])]).astype(np.int64)
-        np.save(out / f"{stem}_offsets.npy", offsets, allow_pickle=False)
+        np.save(out / f"{offsets_name}.npy", offsets, allow_pickle=False)
         np.save(
             out / f"{key}.npy", np.concatenate(ragged[key]).astype(np.int64), allow_pickle=False
         )

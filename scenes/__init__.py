@@ -2,8 +2,9 @@
 street-level renderers, sensor corruptions and splits on disk. Road maps, geometry and the
 vehicle box live one floor down, in ``roads``."""
 
-from scenes.dataset import Split, SplitConfig, TwoStageEntry, generate_split, open_split
+from scenes.generate import SplitConfig, generate_split
 from scenes.observation import ObservationConfig
+from scenes.split import Split, TwoStageEntry, open_split
 from scenes.tokens import Token, TokenConfig
 from scenes.traffic import TrafficConfig, TrafficLog, Trip, simulate
 

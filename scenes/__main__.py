@@ -10,8 +10,9 @@ import sys
 from cluster import add_worker_flags, options_from
 from memory_bank.numbers import number_arg
 from roads.networks import resolve_network
-from scenes.dataset import EGO_SAMPLING, SplitConfig, generate_split, open_split
+from scenes.generate import EGO_SAMPLING, SplitConfig, generate_split
 from scenes.observation import ObservationConfig
+from scenes.split import open_split
 
 
 def _generate(args: argparse.Namespace) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from roads.navsim import COMMAND_NAMES
-from scenes.dataset import Split
+from scenes.split import Split
 from scenes.traffic import STOPPED_SPEED_MPS
 
 # Side of the square map cells that count distinct places (m).

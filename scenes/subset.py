@@ -1,4 +1,4 @@
-"""A split made of some of another split's tokens, in the same format (`scenes.dataset`).
+"""A split made of some of another split's tokens, in the same format (`scenes.split`).
 
 Filters (e.g. `eval.filters`) decide which tokens stay; this module writes them: every
 per-token array is cut to the kept tokens in their order, `prev_index` and `group` are
@@ -17,10 +17,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from folders import sha256_file
-from scenes.dataset import _RAGGED, _TOKEN_ARRAYS, MANIFEST, NETWORK_FILE, Split, command_counts
-
-_STEMS = {"route_lanes": "route_lane", "route_roadblocks": "route_roadblock"}
+from folders import MANIFEST, sha256_file
+from scenes.split import NETWORK_FILE, RAGGED_ARRAYS, TOKEN_ARRAYS, Split, command_counts
 
 
 def write_subset(
@@ -62,19 +60,19 @@ def write_subset(
     out.mkdir(parents=True, exist_ok=True)
     if (out / MANIFEST).exists():
         (out / MANIFEST).unlink()
-    for name, dtype in _TOKEN_ARRAYS.items():
+    for name, dtype in TOKEN_ARRAYS.items():
         values = np.asarray(a[name])[keep].astype(dtype)
         if name == "prev_index":
             values = np.where(values >= 0, new_index[np.maximum(values, 0)], -1)
         elif name == "group":
             values = np.where(values >= 0, new_index[np.maximum(values, 0)], -1)
         np.save(out / f"{name}.npy", values, allow_pickle=False)
-    for name in _RAGGED:
-        offsets = np.asarray(a[f"{_STEMS[name]}_offsets"], dtype=np.int64)
+    for name, offsets_name in RAGGED_ARRAYS.items():
+        offsets = np.asarray(a[offsets_name], dtype=np.int64)
         pieces = [np.asarray(a[name][offsets[i] : offsets[i + 1]]) for i in keep]
         counts = np.array([len(p) for p in pieces], dtype=np.int64)
         np.save(
-            out / f"{_STEMS[name]}_offsets.npy",
+            out / f"{offsets_name}.npy",
             np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
             allow_pickle=False,
         )

@@ -19,7 +19,7 @@ def grid_training_data(root, *, tokens: int, prior_dim: int) -> dict:
     """A 3x3 netgenerate grid under `root`, a `tokens`-token train split with SUMO traffic
     and its memory bank of `prior_dim`-d embeddings: {"split", "bank", "root"}."""
     from roads import netgenerate
-    from scenes.dataset import SplitConfig, generate_split
+    from scenes.generate import SplitConfig, generate_split
     from scenes.observation import ObservationConfig
     from scenes.street_view import build_bank
 

@@ -14,7 +14,7 @@ from eval import runner
 from eval.report import HUMAN_LOG, PDM_CLOSED
 from memory_bank.bank import MemoryBank
 from roads import netgenerate
-from scenes.dataset import SplitConfig, generate_split
+from scenes.generate import SplitConfig, generate_split
 from scenes.street_view import build_bank
 
 TWO = WorkerOptions(workers=2)

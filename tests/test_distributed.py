@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from roads import netgenerate
-from scenes.dataset import SplitConfig, generate_split, open_split
+from scenes.generate import SplitConfig, generate_split
 from scenes.observation import ObservationConfig
+from scenes.split import open_split
 from scenes.street_view import build_bank
 from train import distributed
 from train.config import load_file

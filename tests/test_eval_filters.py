@@ -20,7 +20,8 @@ from eval.filters import (
 from eval.scoring import epdms, pdms, score_tokens
 from folders import sha256_file
 from roads import netgenerate
-from scenes.dataset import SplitConfig, generate_split, open_split
+from scenes.generate import SplitConfig, generate_split
+from scenes.split import open_split
 from scenes.subset import write_subset
 
 # The split of tests/test_scenes_dataset.py: 40 tokens in runs of 8 on a 3 x 3 grid.

@@ -414,7 +414,7 @@ def test_planner_with_priors_needs_the_bank(world):
 def test_demo_cache_keys_follow_the_split_and_the_checkpoint(world, tmp_path):
     import shutil
 
-    from scenes.dataset import split_key
+    from scenes.split import split_key
     from train.workdir import run_key as model_key
 
     root = world["root"]

@@ -6,7 +6,7 @@ import pytest
 
 from folders import VERIFY_LEVELS, check_verify
 from memory_bank import MemoryBank
-from scenes.dataset import open_split
+from scenes.split import open_split
 
 
 def test_one_verify_vocabulary_for_banks_and_splits(tmp_path):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import grid_training_data
 
-from scenes.dataset import open_split
+from scenes.split import open_split
 from train.config import VocabularyConfig, load_file, override
 from train.planners import vocabulary as vocab_lib
 from train.planners import vocabulary_scores

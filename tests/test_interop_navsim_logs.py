@@ -14,7 +14,8 @@ from interop.navsim_scores import read_table
 from interop.nuplan_map import GpkgLayoutError, nuplan_ids, read_roadmap
 from roads import netgenerate
 from roads.geometry import from_frame
-from scenes.dataset import SplitConfig, generate_split, open_split
+from scenes.generate import SplitConfig, generate_split
+from scenes.split import open_split
 
 CONFIG = SplitConfig(
     split="mini", seed=11, tokens=6, window_s=(5.0, 25.0), insert_rate_per_s=0.5, run_frames=3

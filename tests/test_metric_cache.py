@@ -18,7 +18,7 @@ from eval.filters import constant_velocity_plans
 from eval.report import HUMAN_LOG, PDM_CLOSED
 from eval.scoring import ScoringConfig, prepare_token, score_candidates, score_token
 from roads import netgenerate
-from scenes.dataset import SplitConfig, generate_split
+from scenes.generate import SplitConfig, generate_split
 
 FIELDS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")
 
@@ -323,7 +323,7 @@ def test_workers_read_the_cache_from_disk(splits):
 
 def test_filter_verdicts_read_from_the_cache_equal_those_prepared_here(splits):
     from eval.filters import SceneFilter, judge
-    from scenes.dataset import open_split
+    from scenes.split import open_split
 
     directory = splits / "one"
     cache = metric_cache.open_metric_cache(

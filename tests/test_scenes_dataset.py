@@ -16,8 +16,9 @@ import pytest
 from roads import netgenerate
 from roads.roadmap import RoadMap
 from scenes.__main__ import main
-from scenes.dataset import GENERATOR_VERSION, SplitConfig, generate_split, open_split
+from scenes.generate import GENERATOR_VERSION, SplitConfig, generate_split
 from scenes.observation import pixel_grid, render_observation
+from scenes.split import open_split
 from scenes.tokens import TokenConfig, box_on_road, make_token, perturbed_pose
 from scenes.traffic import simulate
 from scenes.world import world_raster

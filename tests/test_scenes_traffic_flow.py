@@ -10,14 +10,8 @@ import numpy as np
 import pytest
 
 from roads import netgenerate
-from scenes.dataset import (
-    SplitConfig,
-    draw_order,
-    generate_split,
-    open_split,
-    sampling_summary,
-    select_tokens,
-)
+from scenes.generate import SplitConfig, draw_order, generate_split, sampling_summary, select_tokens
+from scenes.split import open_split
 from scenes.traffic import (
     CYCLE_PROGRAM_ID,
     TrafficConfig,

@@ -28,7 +28,7 @@ from conftest import grid_training_data
 
 from memory_bank import corrupt_priors
 from scenes import corruptions
-from scenes.dataset import open_split
+from scenes.split import open_split
 from train import checkpoint, parallel
 from train.config import load_file, override
 from train.experiment import build_experiment, load_state

@@ -38,7 +38,7 @@ def _matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
 
 def _data(root: pathlib.Path, tokens: int) -> tuple[pathlib.Path, pathlib.Path]:
     from roads import netgenerate
-    from scenes.dataset import SplitConfig, generate_split
+    from scenes.generate import SplitConfig, generate_split
     from scenes.street_view import build_bank
 
     net = netgenerate(root, "grid", grid_number=4, grid_length=100)
@@ -74,7 +74,7 @@ def _time_config(
     fast_compile: bool,
     overrides: list[str] = (),
 ) -> dict[str, float]:
-    from scenes.dataset import open_split
+    from scenes.split import open_split
     from train import parallel
     from train.config import load_file, override
     from train.experiment import build_experiment

@@ -110,7 +110,7 @@ def build_batch(
     bev: Any = None,
     vocabulary_targets: Any = None,
 ) -> Batch:
-    """The batch of tokens `indices` (int [B]) of an open split (`scenes.dataset.open_split`).
+    """The batch of tokens `indices` (int [B]) of an open split (`scenes.split.open_split`).
 
     retriever: a `memory_bank.Retriever` (priors from each token's map-frame pose and
       driving command), or None for a planner without priors.

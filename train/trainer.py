@@ -276,7 +276,7 @@ def _train_locked(
     verify,
     target_cache_dir=None,
 ) -> TrainResult:
-    from scenes.dataset import open_split
+    from scenes.split import open_split
 
     check = "full" if verify else "size"
     split = open_split(split_dir, verify=check)
