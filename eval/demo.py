@@ -3,6 +3,7 @@
     python -m eval.demo                 # the `demo` size: <= 20 minutes on 2 CPU cores
     python -m eval.demo --size full     # every Table 5 configuration, 3 seeds (LTF family ~2.6 h)
     python -m eval.demo --size paper    # the same at the paper's planner scale (GPU)
+    python -m eval.demo --workers 2     # bank, splits, metric caches on 2 local Ray workers
 
 Stages, each cached so a rerun resumes where the last one stopped:
   1. the Berlin memory bank (street views every 5 m, frozen random-feature encoder);
@@ -30,6 +31,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from cluster import IN_PROCESS, WorkerOptions, add_worker_flags, options_from
 from eval import conditions, curves, report, report_files
 from eval.cache import REFERENCE, EvaluationCache
 from eval.demo_config import (
@@ -60,15 +62,22 @@ def say(message: str) -> None:
     print(f"[demo] {message}", flush=True)
 
 
-def build_bank(config: DemoConfig, data_dir: pathlib.Path, *, quiet: bool) -> pathlib.Path:
-    """Stage 1: the memory bank of the demo's network (skipped when already built)."""
+def build_bank(
+    config: DemoConfig,
+    data_dir: pathlib.Path,
+    *,
+    quiet: bool,
+    workers: WorkerOptions = IN_PROCESS,
+) -> pathlib.Path:
+    """Stage 1: the memory bank of the demo's network (skipped when already built);
+    `workers` renders and encodes its batches on Ray workers (the same bytes)."""
     bank = data_dir / "bank"
     if is_bank_folder(bank):
         say(f"bank: cached in {bank}")
         return bank
     from scenes.street_view import build_bank as build_street_view_bank
 
-    build_street_view_bank(config.network, bank, progress=not quiet)
+    build_street_view_bank(config.network, bank, progress=not quiet, workers=workers)
     return bank
 
 
@@ -77,36 +86,55 @@ SCORED_SPLITS = ("val", "test", "navhard")
 
 
 def build_splits(
-    config: DemoConfig, data_dir: pathlib.Path, *, quiet: bool
+    config: DemoConfig,
+    data_dir: pathlib.Path,
+    *,
+    quiet: bool,
+    workers: WorkerOptions = IN_PROCESS,
 ) -> dict[str, pathlib.Path]:
     """Stage 2: every split of the size (generation skips a split already made with the
     same settings and resumes a partial one), then its scene filter: the generated tokens
     go to `splits/generated/<name>`, the filtered split the experiment uses to
-    `splits/<name>` (cached by the source's manifest and the filter)."""
+    `splits/<name>` (cached by the source's manifest and the filter). `workers`: the
+    splits are generated as tasks on Ray workers (each split one SUMO simulation: one
+    task; the same bytes as here) and their metric caches prepared in tiles."""
     from eval.filters import filter_split
-    from scenes.generate import SplitConfig, generate_split
+    from scenes.generate import SplitConfig, generate_splits
     from scenes.split import open_split
 
+    splits_dir = data_dir / "splits"
+    generated = {
+        plan.name: splits_dir / plan.name
+        if plan.filter is None
+        else splits_dir / "generated" / plan.name
+        for plan in config.splits
+    }
+    jobs = [
+        (
+            SplitConfig(
+                split=plan.name,
+                seed=plan.seed,
+                tokens=plan.tokens,
+                two_stage=plan.two_stage,
+                window_s=plan.window_s,
+                insert_rate_per_s=plan.insert_rate_per_s,
+                stage2_per_group=plan.stage2_per_group,
+            ),
+            generated[plan.name],
+        )
+        for plan in config.splits
+    ]
+    manifests = {name: target / MANIFEST for name, target in generated.items()}
+    before = {n: m.stat().st_mtime_ns if m.is_file() else None for n, m in manifests.items()}
+    generate_splits(config.network, jobs, workers=workers, progress=not quiet)
     out = {}
     for plan in config.splits:
-        target = data_dir / "splits" / plan.name
-        if plan.filter is not None:
-            filtered, target = target, data_dir / "splits" / "generated" / plan.name
-        split_config = SplitConfig(
-            split=plan.name,
-            seed=plan.seed,
-            tokens=plan.tokens,
-            two_stage=plan.two_stage,
-            window_s=plan.window_s,
-            insert_rate_per_s=plan.insert_rate_per_s,
-            stage2_per_group=plan.stage2_per_group,
-        )
-        manifest = target / MANIFEST
-        before = manifest.stat().st_mtime_ns if manifest.is_file() else None
-        generate_split(config.network, split_config, target, progress=not quiet)
-        cached = before is not None and manifest.stat().st_mtime_ns == before
+        target = generated[plan.name]
+        cached = before[plan.name] is not None
+        cached = cached and manifests[plan.name].stat().st_mtime_ns == before[plan.name]
         say(f"split {plan.name}: {'cached' if cached else 'generated'} in {target}")
         if plan.filter is not None:
+            filtered = splits_dir / plan.name
             filter_split(target, filtered, filter=plan.filter, progress=not quiet)
             note = open_split(filtered).manifest["filter"]
             reasons = ", ".join(f"{k} {v}" for k, v in sorted(note["reason_counts"].items()))
@@ -121,7 +149,7 @@ def build_splits(
             # val EPDMS and by the evaluation (`eval.metric_cache`; kept while current).
             from eval.metric_cache import build_metric_cache
 
-            cache = build_metric_cache(target, progress=not quiet)
+            cache = build_metric_cache(target, progress=not quiet, workers=workers)
             say(f"split {plan.name}: metric cache in {cache}")
     return out
 
@@ -404,12 +432,18 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="bank and splits (default data/<size>)")
     p.add_argument("--runs", default=None, help="checkpoints and report (default runs/<size>)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_worker_flags(p)  # the bank, the splits (one task each) and their metric caches
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     config = get_config(args.size)
+    try:
+        workers = options_from(args)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     suffix = ""
     if args.network is not None:
         from roads.networks import resolve_network
@@ -433,9 +467,9 @@ def main(argv: list[str] | None = None) -> int:
         return now
 
     t = time.perf_counter()
-    bank = build_bank(config, data_dir, quiet=args.quiet)
+    bank = build_bank(config, data_dir, quiet=args.quiet, workers=workers)
     t = lap("bank", t)
-    splits = build_splits(config, data_dir, quiet=args.quiet)
+    splits = build_splits(config, data_dir, quiet=args.quiet, workers=workers)
     t = lap("splits", t)
     workdirs = train_models(config, splits, bank, runs_dir, quiet=args.quiet)
     t = lap("training", t)

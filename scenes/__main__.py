@@ -10,37 +10,64 @@ import sys
 from cluster import add_worker_flags, options_from
 from memory_bank.numbers import number_arg
 from roads.networks import resolve_network
-from scenes.generate import EGO_SAMPLING, SplitConfig, generate_split
+from scenes.generate import EGO_SAMPLING, SplitConfig, generate_splits
 from scenes.observation import ObservationConfig
 from scenes.split import open_split
 
 
+def _per_split(flag: str, values: list, count: int) -> list:
+    """One value per split: `values` given once (shared) or once per split."""
+    if len(values) == 1:
+        return values * count
+    if len(values) != count:
+        raise ValueError(
+            f"--{flag}: {len(values)} values for {count} splits; give one (shared by all) "
+            "or one per --split, in the same order"
+        )
+    return values
+
+
 def _generate(args: argparse.Namespace) -> int:
-    window = tuple(args.window) if args.window else SplitConfig.window_s
-    config = SplitConfig(
-        split=args.split,
-        seed=args.seed,
-        tokens=args.tokens,
-        two_stage=args.two_stage,
-        window_s=(float(window[0]), float(window[1])),
-        insert_rate_per_s=args.rate,
-        vehicles_per_lane_km=None if args.vehicles_per_lane_km <= 0 else args.vehicles_per_lane_km,
-        ego_sampling=args.ego_sampling,
-        stage2_per_group=args.stage2_per_group,
-        max_agents=args.max_agents,
-        observation=ObservationConfig(size=args.size, range_m=args.range),
-    )
-    out = generate_split(
+    count = len(args.split)
+    if len(args.out) != count:
+        raise ValueError(
+            f"{count} --split name(s) and {len(args.out)} --out folder(s): give one --out per split"
+        )
+    windows = [tuple(w) for w in args.window] if args.window else [SplitConfig.window_s]
+    seeds = _per_split("seed", args.seed, count)
+    tokens = _per_split("tokens", args.tokens, count)
+    windows = _per_split("window", windows, count)
+    workers = options_from(args)
+    configs = [
+        SplitConfig(
+            split=name,
+            seed=seed,
+            tokens=size,
+            two_stage=args.two_stage,
+            window_s=(float(window[0]), float(window[1])),
+            insert_rate_per_s=args.rate,
+            vehicles_per_lane_km=(
+                None if args.vehicles_per_lane_km <= 0 else args.vehicles_per_lane_km
+            ),
+            ego_sampling=args.ego_sampling,
+            stage2_per_group=args.stage2_per_group,
+            max_agents=args.max_agents,
+            observation=ObservationConfig(size=args.size, range_m=args.range),
+        )
+        for name, seed, size, window in zip(args.split, seeds, tokens, windows, strict=True)
+    ]
+    outs = generate_splits(
         args.network,
-        config,
-        args.out,
+        list(zip(configs, args.out, strict=True)),
+        workers=workers,
         progress=not args.quiet,
         overwrite=args.overwrite,
         chunk_size=args.chunk_size,
     )
-    split = open_split(out)
-    if not args.quiet:
-        print(f"{out}: {len(split)} tokens, counts {json.dumps(split.manifest['counts'])}")
+    for out in outs:
+        split = open_split(out)
+        if not args.quiet:
+            print(f"{out}: {len(split)} tokens, counts {json.dumps(split.manifest['counts'])}")
     return 0
 
 
@@ -109,19 +136,27 @@ def parser() -> argparse.ArgumentParser:
         default="berlin",
         help="'berlin' (the OSM Berlin network shipped with SUMO) or a .net.xml(.gz) path",
     )
-    g.add_argument("--split", required=True, help="split name recorded in the manifest")
+    g.add_argument(
+        "--split",
+        required=True,
+        nargs="+",
+        help="split name recorded in the manifest; several names make several splits "
+        "(one simulation each, run at once with --workers), each with its own --out",
+    )
     g.add_argument(
         "--seed",
         type=number_arg(int, low=0),
-        default=0,
-        help="seed of traffic, token choice, perturbations",
+        nargs="+",
+        default=[0],
+        help="seed of traffic, token choice, perturbations (one, or one per split)",
     )
     g.add_argument(
         "--tokens",
         type=number_arg(int, low=1),
+        nargs="+",
         required=True,
-        help="number of tokens; with --two-stage the number of stage-1 entries "
-        "(each adds its predecessor and 2 x --stage2-per-group stage-2 tokens)",
+        help="number of tokens (one, or one per split); with --two-stage the number of "
+        "stage-1 entries (each adds its predecessor and 2 x --stage2-per-group stage-2 tokens)",
     )
     g.add_argument(
         "--two-stage",
@@ -138,9 +173,10 @@ def parser() -> argparse.ArgumentParser:
         "--window",
         type=number_arg(float, low=1.5),
         nargs=2,
+        action="append",
         metavar=("START", "END"),
-        help="simulation seconds allowed for t = 0 (default 20 140); use different "
-        "windows or seeds for different splits",
+        help="simulation seconds allowed for t = 0 (default 20 140); once, or once per split "
+        "in --split order; use different windows or seeds for different splits",
     )
     g.add_argument(
         "--rate",
@@ -174,7 +210,9 @@ def parser() -> argparse.ArgumentParser:
         default=32.0,
         help="sensor range in metres (32)",
     )
-    g.add_argument("--out", required=True, help="output directory of the split")
+    g.add_argument(
+        "--out", required=True, nargs="+", help="output directory of each split, in --split order"
+    )
     g.add_argument("--overwrite", action="store_true", help="replace a split made with other args")
     g.add_argument(
         "--chunk-size",
@@ -183,6 +221,7 @@ def parser() -> argparse.ArgumentParser:
         help="tokens per resumable chunk (128); output does not depend on it",
     )
     g.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_worker_flags(g)  # several splits at once (a split is one simulation: one task)
     g.set_defaults(run=_generate)
 
     b = commands.add_parser(

@@ -13,14 +13,16 @@ import os
 import pathlib
 import shutil
 import sys
+from collections.abc import Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from cluster import IN_PROCESS, WorkerOptions, map_tasks
 from folders import MANIFEST, remember_sha256, sha256_file, writer_lock
 from memory_bank.numbers import check_number
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES
-from roads.networks import network_bytes, resolve_network
+from roads.networks import BERLIN, network_bytes, resolve_network
 from roads.roadmap import RoadMap
 from scenes.observation import ObservationConfig, pixel_grid, render_observation
 from scenes.split import (
@@ -378,10 +380,77 @@ def generate_split(
     ValueError for a bad network, zero tokens, an `out_dir` that is not a folder, or an
     existing split made with another config (pass overwrite=True to replace it).
     """
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size={chunk_size} must be >= 1")
     path, name = resolve_network(network)
     out = pathlib.Path(out_dir)
+    _check_target(path, config, out, overwrite=overwrite, chunk_size=chunk_size)
+    with writer_lock(out):
+        return _generate_locked(path, name, config, out, progress, overwrite, chunk_size)
+
+
+def generate_splits(
+    network: str | os.PathLike,
+    splits: Sequence[tuple[SplitConfig, str | os.PathLike]],
+    *,
+    workers: WorkerOptions = IN_PROCESS,
+    progress: bool = True,
+    overwrite: bool = False,
+    chunk_size: int = _CHUNK,
+) -> list[pathlib.Path]:
+    """Several splits of one network, each (config, out_dir) one `generate_split`: one SUMO
+    simulation and its tokens, independent of the others. `workers`: run them as tasks on
+    Ray workers (`cluster.map_tasks`; a split per task, so at most len(splits) at once);
+    each split's files are those `generate_split` writes here, byte for byte. Every
+    target is checked before the first simulation starts (as `generate_split` checks one,
+    plus two splits into one folder). Returns the split folders, in the order given.
+    """
+    path, name = resolve_network(network)
+    outs = [pathlib.Path(out_dir) for _, out_dir in splits]
+    seen: dict[pathlib.Path, str] = {}
+    for (config, _), out in zip(splits, outs, strict=True):
+        where = out.resolve()
+        if where in seen:
+            raise ValueError(
+                f"splits {seen[where]!r} and {config.split!r} are both to be written to {out}"
+            )
+        seen[where] = config.split
+        _check_target(path, config, out, overwrite=overwrite, chunk_size=chunk_size)
+    # A worker resolves "berlin" in its own installation; a path travels absolute (a Ray
+    # worker's current directory is not this one). The split records the same name.
+    where = name if str(network) == BERLIN else str(path.resolve())
+    inner = progress and not workers.uses_ray
+    tasks = [
+        (where, config, str(out.resolve()), inner, overwrite, chunk_size)
+        for (config, _), out in zip(splits, outs, strict=True)
+    ]
+    # Here each split shows its own bars; on workers one bar counts the finished splits.
+    outer = progress and workers.uses_ray
+    for _ in map_tasks(_generate_task, tasks, options=workers, desc="splits", progress=outer):
+        pass
+    return outs
+
+
+def _generate_task(task: tuple[str, SplitConfig, str, bool, bool, int]) -> str:
+    """One split of `generate_splits` (a module-level function: Ray workers import it)."""
+    network, config, out, progress, overwrite, chunk_size = task
+    generate_split(
+        network, config, out, progress=progress, overwrite=overwrite, chunk_size=chunk_size
+    )
+    return out
+
+
+def _check_target(
+    network_path: pathlib.Path,
+    config: SplitConfig,
+    out: pathlib.Path,
+    *,
+    overwrite: bool,
+    chunk_size: int,
+) -> None:
+    """The checks that need no simulation: ValueError for a bad chunk size, an `out` that
+    is a file, a symlink or a folder of other files, or that holds a current split of
+    another config or network (without `overwrite`)."""
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size={chunk_size} must be >= 1")
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise ValueError(f"split folder {out} is a file or a symlink; choose another --out")
     ours = {MANIFEST, f"{MANIFEST}.tmp", NETWORK_FILE, ".partial"}
@@ -392,35 +461,51 @@ def generate_split(
             f"{out} is a folder that is not a split (it holds {', '.join(foreign[:3])}); "
             "choose another --out: a split is only written into its own folder"
         )
-    with writer_lock(out):
-        return _generate_locked(path, name, config, out, progress, overwrite, chunk_size)
+    network_sha = hashlib.sha256(network_bytes(network_path)).hexdigest()
+    if _existing(out, config, network_sha) == "other" and not overwrite:
+        raise _other_split(out)
+
+
+def _other_split(out: pathlib.Path) -> ValueError:
+    held = json.loads((out / MANIFEST).read_text()).get("split")
+    return ValueError(
+        f"{out} already holds split {held!r} made with another config "
+        "or network; pass overwrite=True (--overwrite) or choose another --out"
+    )
+
+
+def _existing(out: pathlib.Path, config: SplitConfig, network_sha: str) -> str:
+    """What `out` holds: "none" (no manifest, or one of an older generator, made again
+    whatever its config: configs of older generators lack the newer fields, so their
+    digests always differ), "same" (a current split of this config and network) or
+    "other" (a current split of another config or network)."""
+    manifest_path = out / MANIFEST
+    if not manifest_path.exists():
+        return "none"
+    try:
+        existing = json.loads(manifest_path.read_text())
+    except ValueError:
+        existing = {}
+    same_network = existing.get("files", {}).get(NETWORK_FILE, {}).get("sha256") == network_sha
+    same_args = existing.get("config_digest") == config.digest() and same_network
+    version = existing.get("generator_version", 1)
+    if not _SAME_BYTES_SINCE[config.two_stage] <= version <= GENERATOR_VERSION:
+        return "none"
+    return "same" if same_args else "other"
 
 
 def _generate_locked(path, name, config, out, progress, overwrite, chunk_size) -> pathlib.Path:
     network_sha = hashlib.sha256(network_bytes(path)).hexdigest()
     manifest_path = out / MANIFEST
-    if manifest_path.exists():
+    held = _existing(out, config, network_sha)
+    if held == "same" and not overwrite:
         try:
-            existing = json.loads(manifest_path.read_text())
-        except ValueError:
-            existing = {}
-        same_network = existing.get("files", {}).get(NETWORK_FILE, {}).get("sha256") == network_sha
-        same_args = existing.get("config_digest") == config.digest() and same_network
-        version = existing.get("generator_version", 1)
-        current = _SAME_BYTES_SINCE[config.two_stage] <= version <= GENERATOR_VERSION
-        if same_args and current and not overwrite:
-            try:
-                open_split(out, verify="full")
-                return out
-            except ValueError as error:
-                print(f"{error}; generating split {config.split!r} again", file=sys.stderr)
-        # A split of an older generator is made again whatever its config (configs of
-        # older generators lack the newer fields, so their digests always differ).
-        elif not same_args and current and not overwrite:
-            raise ValueError(
-                f"{out} already holds split {existing.get('split')!r} made with another config "
-                "or network; pass overwrite=True (--overwrite) or choose another --out"
-            )
+            open_split(out, verify="full")
+            return out
+        except ValueError as error:
+            print(f"{error}; generating split {config.split!r} again", file=sys.stderr)
+    elif held == "other" and not overwrite:
+        raise _other_split(out)
     key = {
         "format_version": FORMAT_VERSION,
         "generator_version": GENERATOR_VERSION,
@@ -623,6 +708,7 @@ __all__ = [
     "SplitConfig",
     "draw_order",
     "generate_split",
+    "generate_splits",
     "moving_share",
     "sampling_summary",
     "sampling_weights",

@@ -1,5 +1,6 @@
 """Workers: tasks on a local Ray cluster give what they give in this process, a killed
-worker's task is run again, and a bank built on 2 workers equals the one built here."""
+worker's task is run again, and a bank or a set of splits built on 2 workers equals the
+one built here."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from eval import runner
 from eval.report import HUMAN_LOG, PDM_CLOSED
 from memory_bank.bank import MemoryBank
 from roads import netgenerate
+from scenes.__main__ import main as scenes_main
 from scenes.generate import SplitConfig, generate_split
 from scenes.street_view import build_bank
 
@@ -90,6 +92,42 @@ def test_bank_on_two_workers_is_byte_identical(ray_cluster, tmp_path):
     assert len(here.node_xy) > 3 * 16  # several batches, so the workers share them
     assert _digests(tmp_path / "here") == _digests(tmp_path / "there")
     np.testing.assert_array_equal(MemoryBank.load(tmp_path / "there").embeddings, here.embeddings)
+
+
+def test_splits_on_two_workers_are_byte_identical(ray_cluster, tmp_path):
+    """`python -m scenes generate` of three splits (one two-stage) on 2 local workers
+    writes the files that one `generate_split` call per split writes here."""
+    net = netgenerate(tmp_path, "grid", grid_number=3, grid_length=100)
+    plans = [("a", 1, 6, (10.0, 30.0)), ("b", 2, 8, (15.0, 35.0)), ("c", 3, 6, (10.0, 40.0))]
+    for name, seed, tokens, window in plans:
+        config = SplitConfig(
+            split=name, seed=seed, tokens=tokens, window_s=window, insert_rate_per_s=1.0
+        )
+        generate_split(net, config, tmp_path / "here" / name, progress=False)
+    hard = SplitConfig(
+        split="h", seed=4, tokens=2, two_stage=True, stage2_per_group=2, window_s=(10.0, 25.0)
+    )
+    generate_split(net, hard, tmp_path / "here" / "h", progress=False)
+    common = ["generate", "--network", str(net), "--quiet", "--workers", "2"]
+    one_stage = [
+        *common,
+        *("--rate", "1.0", "--split", "a", "b", "c", "--seed", "1", "2", "3"),
+        *("--tokens", "6", "8", "6", "--window", "10", "30", "--window", "15", "35"),
+        *("--window", "10", "40", "--out", *(str(tmp_path / "there" / n) for n in "abc")),
+    ]
+    assert scenes_main(one_stage) == 0
+    two_stage = [
+        *common,
+        *("--two-stage", "--stage2-per-group", "2", "--split", "h", "--seed", "4"),
+        *("--tokens", "2", "--window", "10", "25", "--out", str(tmp_path / "there" / "h")),
+    ]
+    assert scenes_main(two_stage) == 0
+    for name in ("a", "b", "c", "h"):
+        here = _digests(tmp_path / "here" / name)
+        assert len(here) == 24  # manifest, network and 22 arrays
+        assert _digests(tmp_path / "there" / name) == here, name
+    # The splits differ from one another (seeds and windows), so no task wrote another's.
+    assert len({_digests(tmp_path / "here" / n)["ego_pose.npy"] for n in "abch"}) == 4
 
 
 def _row_values(rows):

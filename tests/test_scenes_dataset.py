@@ -16,7 +16,7 @@ import pytest
 from roads import netgenerate
 from roads.roadmap import RoadMap
 from scenes.__main__ import main
-from scenes.generate import GENERATOR_VERSION, SplitConfig, generate_split
+from scenes.generate import GENERATOR_VERSION, SplitConfig, generate_split, generate_splits
 from scenes.observation import pixel_grid, render_observation
 from scenes.split import open_split
 from scenes.tokens import TokenConfig, box_on_road, make_token, perturbed_pose
@@ -599,3 +599,29 @@ def test_generate_writes_only_into_a_split_folder(network, tmp_path):
         generate_split(network, SMALL, plain, progress=False)
     assert plain.read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "photos"]
+
+
+def test_several_splits_are_checked_before_the_first_simulation(network, tmp_path, capsys):
+    base = ["generate", "--network", str(network), "--split", "a", "b", "--tokens", "3"]
+    for extra, message in (
+        (["--out", str(tmp_path / "a")], "2 --split name(s) and 1 --out folder(s)"),
+        (["--seed", "1", "2", "3", "--out", "x", "y"], "--seed: 3 values for 2 splits"),
+        (["--window", "5", "9", "--window", "5", "9", "--window", "5", "9"], "--window: 3 values"),
+        (["--workers", "0"], "--workers must be an integer >= 1, got 0"),
+    ):
+        if "--out" not in extra:
+            extra = [*extra, "--out", str(tmp_path / "a"), str(tmp_path / "b")]
+        assert main([*base, *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+    # Two splits into one folder, or one into a folder of other files: nothing simulated.
+    user = tmp_path / "photos"
+    user.mkdir()
+    (user / "holiday.jpg").write_bytes(b"not ours")
+    a, b = SMALL, SplitConfig(**{**SMALL.__dict__, "split": "b"})
+    with pytest.raises(ValueError, match="splits 'small' and 'b' are both to be written to"):
+        generate_splits(network, [(a, tmp_path / "same"), (b, tmp_path / "same")], progress=False)
+    with pytest.raises(ValueError, match="not a split"):
+        generate_splits(network, [(a, tmp_path / "ok"), (b, user)], progress=False)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "same").exists()
+    assert not (tmp_path / "ok").exists()
