@@ -71,25 +71,42 @@ def _load() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
+def _tree_cpu() -> float:
+    """CPU seconds (user + system) of this process and its living descendants: the local
+    Ray cluster's daemons and workers are started below it."""
+    import psutil  # installed with Ray
+
+    total = 0.0
+    me = psutil.Process()
+    for process in [me, *me.children(recursive=True)]:
+        try:
+            times = process.cpu_times()
+            total += times.user + times.system
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+    return total
+
+
 def splits_main(args: argparse.Namespace, many: WorkerOptions) -> None:
-    """Wall time of the split set at 1 worker (in process, each split timed) and N."""
+    """Wall and CPU time of the split set at 1 worker (in process, each split timed) and
+    N (CPU: this process and the local Ray cluster below it)."""
     with tempfile.TemporaryDirectory() as tmp:
         net = netgenerate(tmp, "grid", grid_number=args.grid, grid_length=100)
         begin = time.perf_counter()
         list(map_tasks(_noop, [0, 1], options=many, progress=False))
         startup = time.perf_counter() - begin
         each = {}
-        begin = time.perf_counter()
+        cpu, begin = _tree_cpu(), time.perf_counter()
         for config in SPLIT_SET:
             start = time.perf_counter()
             generate_split(net, config, f"{tmp}/one/{config.split}", progress=False)
             each[config.split] = time.perf_counter() - start
-        one = time.perf_counter() - begin
+        one, one_cpu = time.perf_counter() - begin, _tree_cpu() - cpu
         print(f"load average after 1 worker: {_load()}")
         jobs = [(config, f"{tmp}/many/{config.split}") for config in SPLIT_SET]
-        begin = time.perf_counter()
+        cpu, begin = _tree_cpu(), time.perf_counter()
         generate_splits(net, jobs, workers=many, progress=False)
-        parallel = time.perf_counter() - begin
+        parallel, parallel_cpu = time.perf_counter() - begin, _tree_cpu() - cpu
         same = all(
             _digests(pathlib.Path(f"{tmp}/one/{c.split}"))
             == _digests(pathlib.Path(f"{tmp}/many/{c.split}"))
@@ -101,9 +118,9 @@ def splits_main(args: argparse.Namespace, many: WorkerOptions) -> None:
         for c in SPLIT_SET
     )
     print(f"splits on a {args.grid}x{args.grid} grid: {sizes}; Ray start-up {startup:.1f} s")
-    print(f"{'workers':>8} {'wall s':>8}")
-    print(f"{1:>8} {one:8.1f}")
-    print(f"{args.workers:>8} {parallel:8.1f}")
+    print(f"{'workers':>8} {'wall s':>8} {'CPU s':>8}")
+    print(f"{1:>8} {one:8.1f} {one_cpu:8.1f}")
+    print(f"{args.workers:>8} {parallel:8.1f} {parallel_cpu:8.1f}")
     print(f"load average after: {_load()}")
     print(
         f"summary: {args.workers} workers vs 1: {one / parallel:.2f}x faster "

@@ -414,12 +414,12 @@ def generate_splits(
             )
         seen[where] = config.split
         _check_target(path, config, out, overwrite=overwrite, chunk_size=chunk_size)
-    # A worker resolves "berlin" in its own installation; a path travels absolute (a Ray
-    # worker's current directory is not this one). The split records the same name.
-    where = name if str(network) == BERLIN else str(path.resolve())
+    # A worker resolves "berlin" in its own installation; paths travel absolute, so that
+    # they do not depend on a worker's current directory (the split records the same name).
+    network_arg = name if str(network) == BERLIN else str(path.resolve())
     inner = progress and not workers.uses_ray
     tasks = [
-        (where, config, str(out.resolve()), inner, overwrite, chunk_size)
+        (network_arg, config, str(out.resolve()), inner, overwrite, chunk_size)
         for (config, _), out in zip(splits, outs, strict=True)
     ]
     # Here each split shows its own bars; on workers one bar counts the finished splits.
