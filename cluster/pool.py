@@ -15,9 +15,9 @@ One function serves every parallel stage of the project (bank building, scoring,
 Ray is an optional dependency (`pip install -e .[ray]`); asking for workers without it is a
 one-line error. A task whose worker process dies (killed, out of memory) is run again, up
 to `max_retries` times; a task that raises is not retried (the error is the caller's to
-see). Results are the task function's return values, so the caller decides the order of
-what it writes: a stage whose tasks are pure functions of their inputs gives the same bytes
-whatever the worker count.
+see: the exception the task raised, as in this process). Results are the task function's
+return values, so the caller decides the order of what it writes: a stage whose tasks are
+pure functions of their inputs gives the same bytes whatever the worker count.
 """
 
 from __future__ import annotations
@@ -110,7 +110,14 @@ def map_tasks(
             finished, _ = ray.wait(list(pending), num_returns=1)
             for ref in finished:
                 index = pending.pop(ref)
-                result = ray.get(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayTaskError as error:
+                    # The task's own exception, as the in-process path raises it (one
+                    # line for a CLI to print); the worker's traceback stays its cause.
+                    if isinstance(error.cause, Exception):
+                        raise error.cause from error
+                    raise
                 bar.update(1)
                 yield index, result
 

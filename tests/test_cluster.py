@@ -77,6 +77,19 @@ def test_killed_worker_task_is_retried(ray_cluster, tmp_path):
     assert os.path.exists(os.path.join(marker_dir, "attempt_2"))
 
 
+def test_a_task_error_is_the_task_s_own_exception(ray_cluster):
+    def _check(x):
+        if x == 3:
+            raise ValueError(f"task {x} is bad: pick another")
+        return x
+
+    for options in (IN_PROCESS, TWO):
+        with pytest.raises(ValueError) as raised:
+            dict(map_tasks(_check, list(range(6)), options=options, progress=False))
+        assert type(raised.value) is ValueError, type(raised.value)
+        assert str(raised.value) == "task 3 is bad: pick another"
+
+
 def _digests(directory):
     return {
         p.name: hashlib.sha256(p.read_bytes()).hexdigest()
