@@ -402,13 +402,43 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data", default=None, help="bank and splits (default data/<size>)")
     p.add_argument("--runs", default=None, help="checkpoints and report (default runs/<size>)")
+    p.add_argument(
+        "--models",
+        default=None,
+        help="comma-separated configurations of the size to train and score (e.g. "
+        "blind,oracle for Table 1's references; baseline and prioreye are always in)",
+    )
+    p.add_argument("--seeds", default=None, help="comma-separated training seeds (e.g. 0,1,2)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="training steps of every model instead of the size's (use another --runs)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
+
+
+def _integers(flag: str, text: str) -> list[int]:
+    """`"0,1,2"` -> [0, 1, 2]; ValueError naming `flag` otherwise."""
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated integers, got {text!r}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     config = get_config(args.size)
+    try:
+        config = config.select(
+            models=None if args.models is None else [m for m in args.models.split(",") if m],
+            seeds=None if args.seeds is None else _integers("--seeds", args.seeds),
+            steps=args.steps,
+        )
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     suffix = ""
     if args.network is not None:
         from roads.networks import resolve_network

@@ -25,6 +25,7 @@ train / val (ablations, paper Table 5) / test (one-stage, navtest-like) / navhar
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 from train import configs
 
@@ -115,6 +116,39 @@ class DemoConfig:
     seeds: tuple[int, ...]
     train_steps: int | None = None
     eval_batch_size: int = 32
+
+    def select(
+        self,
+        *,
+        models: Sequence[str] | None = None,
+        seeds: Sequence[int] | None = None,
+        steps: int | None = None,
+    ) -> DemoConfig:
+        """This size with fewer models (config names, e.g. `("blind", "oracle")`; the
+        tables' references `baseline` and `prioreye` are always kept), other seeds, or
+        another step count. Raises ValueError naming what is not allowed."""
+        out = self
+        if models is not None:
+            known = {m.config: m for m in self.models}
+            unknown = [name for name in models if name not in known]
+            if unknown:
+                raise ValueError(
+                    f"size {self.size!r} has no model {', '.join(map(repr, unknown))}; "
+                    f"choose from {', '.join(known)}"
+                )
+            wanted = {BASELINE.config, PRIOREYE.config, *models}
+            out = dataclasses.replace(
+                out, models=tuple(m for m in self.models if m.config in wanted)
+            )
+        if seeds is not None:
+            if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+                raise ValueError(f"seeds must be distinct non-negative integers, got {seeds}")
+            out = dataclasses.replace(out, seeds=tuple(seeds))
+        if steps is not None:
+            if steps < 1:
+                raise ValueError(f"steps must be a positive integer, got {steps}")
+            out = dataclasses.replace(out, train_steps=steps)
+        return out
 
     def split(self, name: str) -> SplitPlan:
         """The split called `name`."""

@@ -42,6 +42,24 @@ def test_sizes_name_existing_configs_and_full_has_three_seeds():
         get_config("demo").split("nope")
 
 
+def test_select_keeps_the_references_and_refuses_what_the_size_lacks():
+    full = get_config("full")
+    table1 = full.select(models=["blind", "oracle"], seeds=[0, 1], steps=3000)
+    assert [m.config for m in table1.models] == ["baseline", "prioreye", "blind", "oracle"]
+    assert (table1.seeds, table1.train_steps, table1.splits) == ((0, 1), 3000, full.splits)
+    # The plan asks only for the chosen models, and still every table's reference.
+    labels = {label for label, _, _ in demo.evaluation_plan(table1)}
+    assert labels == {m.label for m in table1.models}
+    assert full.select() == full
+    with pytest.raises(ValueError, match="size 'demo' has no model 'oracle'; choose from"):
+        get_config("demo").select(models=["oracle"])
+    with pytest.raises(ValueError, match="distinct non-negative"):
+        full.select(seeds=[1, 1])
+    with pytest.raises(ValueError, match="positive"):
+        full.select(steps=0)
+    assert demo.main(["--seeds", "x"]) == 2 and demo.main(["--models", "nope"]) == 2
+
+
 def test_configs_carry_their_table_labels():
     labels = [configs.label(name) for name in configs.names()]
     assert len(set(labels)) == len(labels) and "common" not in configs.names()
