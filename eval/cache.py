@@ -92,3 +92,21 @@ class EvaluationCache:
             return None
         plans, scores = (np.load(f, allow_pickle=False) for f in files)
         return plans, scores
+
+    def saved_plans(
+        self, label: str, split_dir: str | os.PathLike, split: str
+    ) -> dict[int, np.ndarray]:
+        """Nominal plans float32 [T, 8, 3] of planner `label` by training seed, from every
+        entry on split `split` computed from the split in `split_dir` as it is now (its
+        key's split part); entries of another version of the split are left out."""
+        current = split_key(split_dir) + "/"
+        out = {}
+        pattern = f"{safe_name(label)}__*__{safe_name(split)}__nominal.key"
+        for stamp in sorted(self.directory.glob(pattern)):
+            seed_text = stamp.name[len(safe_name(label)) + 2 :].split("__")[0]
+            if not seed_text.isdigit() or not stamp.read_text().startswith(current):
+                continue
+            found = self.plans_and_scores(label, int(seed_text), split)
+            if found is not None:
+                out[int(seed_text)] = found[0]
+        return out

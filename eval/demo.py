@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from eval import conditions, curves, report, report_files
+from eval import conditions, curves, headroom, report, report_files
 from eval.cache import REFERENCE, EvaluationCache
 from eval.demo_config import (
     BASELINE,
@@ -275,6 +275,55 @@ def evaluate_models(
     return records
 
 
+# Table 1's LTF-family rows whose plans the headroom analysis rescores (`eval.headroom`).
+HEADROOM_MODELS = (BASELINE, PRIOREYE, BLIND, ORACLE)
+HEADROOM_SPLIT = "test"
+
+
+def headroom_records(
+    config: DemoConfig,
+    splits: dict[str, pathlib.Path],
+    workdirs: dict[tuple[str, int], pathlib.Path],
+    cache: pathlib.Path,
+    *,
+    quiet: bool,
+) -> list[Evaluation]:
+    """Stage 5: the nominal test plans of Table 1's LTF-family models rescored with the
+    path on the logged route and at the human's pace (`eval.headroom`), cached beside the
+    evaluations with the same keys."""
+    from eval import runner
+
+    store = EvaluationCache(cache)
+    split_dir = splits[HEADROOM_SPLIT]
+    prefix = split_key(split_dir)
+    chosen = headroom.VARIANTS[1:]
+    records: list[Evaluation] = []
+    opened = lines = None
+    for model in HEADROOM_MODELS:
+        if model not in config.models:
+            continue
+        for seed in config.seeds:
+            key = f"{prefix}/{train_workdir.run_key(workdirs[(model.label, seed)])}"
+            names = [headroom.condition_name(v) for v in chosen]
+            found = [store.get(model.label, seed, HEADROOM_SPLIT, n, key) for n in names]
+            if all(r is not None for r in found):
+                records += found
+                continue
+            saved = store.plans_and_scores(model.label, seed, HEADROOM_SPLIT)
+            if saved is None:
+                continue
+            if opened is None:
+                opened = runner.ScoredSplit.open(split_dir, name=HEADROOM_SPLIT)
+                lines = headroom.centerlines(opened)
+            say(f"headroom {model.label} seed {seed} on {HEADROOM_SPLIT}")
+            for record in headroom.evaluate(
+                opened, {(model.label, seed): saved[0]}, lines=lines, which=chosen
+            ):
+                store.put(record, key, [])
+                records.append(record)
+    return records
+
+
 def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[report.Table]:
     """The paper's tables from the records: Table 1 on test and navhard, Table 3 and 4 on
     navhard, Table 5 on val (the rows whose models this size trains), each followed by
@@ -333,6 +382,9 @@ def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[repor
         "table5_val_paired",
         "Table 5, paired differences on val",
     )
+    labels = [m.label for m in HEADROOM_MODELS if m in config.models]
+    if any(r.condition.startswith(headroom.CONDITION_PREFIX) for r in records):
+        tables += headroom.tables(records, HEADROOM_SPLIT, labels)
     claims = report.paper_claims(
         baseline=base,
         full=full,
@@ -470,6 +522,9 @@ def main(argv: list[str] | None = None) -> int:
     t = lap("training", t)
     records = evaluate_models(
         config, splits, bank, workdirs, runs_dir / "evaluations", quiet=args.quiet
+    )
+    records += headroom_records(
+        config, splits, workdirs, runs_dir / "evaluations", quiet=args.quiet
     )
     t = lap("evaluation", t)
     tables = make_tables(config, records)

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from eval import conditions, demo, report
+from eval import conditions, demo, headroom, report
 from eval.demo_config import ABLATION_ROWS, SIZES, get_config
 from eval.report import Evaluation, StageSummary
 from train import configs
@@ -104,7 +104,20 @@ def test_plan_feeds_every_table(size):
     for split in ("test", "navhard"):
         for which in (report.PDM_CLOSED, report.HUMAN_LOG):
             records.append(_record(which, split, "nominal", 0, 0.9))
+    # The headroom analysis's variants of Table 1's LTF-family rows on test.
+    headroom_labels = [m.label for m in demo.HEADROOM_MODELS if m in config.models]
+    for label in headroom_labels:
+        for seed in config.seeds:
+            for k, variant in enumerate(headroom.VARIANTS[1:]):
+                name = headroom.condition_name(variant)
+                records.append(_record(label, "test", name, seed, 0.6 + 0.1 * k))
     tables = {t.name: t for t in demo.make_tables(config, records)}
+    rows = tables.pop("headroom_test").rows
+    assert [(r[0], r[1]) for r in rows] == [
+        (label, v) for label in headroom_labels for v in headroom.VARIANTS
+    ]
+    gaps = tables.pop("headroom_test_paired").rows
+    assert [r[1].interval.estimate for r in gaps[:3]] == pytest.approx([0.1, 0.2, 0.3])
     assert set(tables) == {
         "table1_test",
         "table1_navhard",
