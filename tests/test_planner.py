@@ -152,30 +152,6 @@ def test_loss_and_displacement_against_numpy():
     np.testing.assert_allclose(np.mean(per_sample), expected_l1, rtol=1e-6)
 
 
-def test_lateral_weight_measures_the_error_in_the_logged_pose_frame():
-    # The target heads north (pi/2): an x error is cross-track, a y error along-track.
-    target = np.zeros((1, 2, 3), np.float32)
-    target[..., 2] = np.pi / 2
-    across = target + np.array([2.0, 0.0, 0.0], np.float32)
-    along = target + np.array([0.0, 2.0, 0.0], np.float32)
-    turned = target + np.array([0.0, 0.0, 0.6], np.float32)
-    for call in (trajectory_loss, jax.jit(trajectory_loss, static_argnums=2)):
-        assert float(call(across, target, 3.0)) == pytest.approx(3.0 * 2.0 / 3.0, rel=1e-6)
-        assert float(call(along, target, 3.0)) == pytest.approx(2.0 / 3.0, rel=1e-6)
-        assert float(call(turned, target, 3.0)) == pytest.approx(0.6 / 3.0, rel=1e-6)
-    # Weight 1 is the L1 in rotated axes, against numpy in float64.
-    rng = np.random.default_rng(1)
-    poses = rng.normal(size=(4, 8, 3)).astype(np.float32)
-    goal = rng.normal(size=(4, 8, 3)).astype(np.float32)
-    e = (poses - goal).astype(np.float64)
-    c, s = np.cos(goal[..., 2].astype(np.float64)), np.sin(goal[..., 2].astype(np.float64))
-    expected = (np.abs(c * e[..., 0] + s * e[..., 1]) + np.abs(c * e[..., 1] - s * e[..., 0]))
-    expected = (expected + np.abs(e[..., 2])).mean() / 3.0
-    assert float(trajectory_loss(poses, goal, 1.0)) == pytest.approx(expected, rel=1e-5)
-    # Weight 0 keeps TransFuser's ego-frame L1.
-    assert float(trajectory_loss(poses, goal, 0.0)) == pytest.approx(np.abs(e).mean(), rel=1e-6)
-
-
 def test_schedule_is_warmup_then_cosine():
     optim = OptimConfig(learning_rate=2e-3, warmup_steps=10, total_steps=110, end_factor=0.1)
     schedule = learning_rate_schedule(optim)

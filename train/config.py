@@ -68,10 +68,6 @@ class PlannerConfig:
     bev_weight: weight of the auxiliary BEV semantic-segmentation loss (TransFuser's
     `bev_semantic_weight`, equal to its trajectory weight: 1.0 here against our unit-weight
     trajectory L1); 0 = no BEV head (the default, what an old config.json rebuilds).
-    lateral_weight: 0 = TransFuser's trajectory L1 in the ego frame (the default, what an
-    old config.json rebuilds); > 0 = the position error measured in each logged pose's
-    frame instead, its along-track part plus `lateral_weight` times its cross-track part
-    (`train.step.trajectory_loss`): lateral error is what fails the drivable-area metric.
     bev_size, bev_range_m: the label grid (`scenes.bev.BevConfig`: bev_size cells over
     bev_range_m ahead and bev_range_m / 2 to each side); bev_size must be a multiple of
     token_grid (each BEV token decodes a square patch of cells).
@@ -96,7 +92,6 @@ class PlannerConfig:
     bev_size: int = 32
     bev_range_m: float = 32.0
     family: str = "ltf"
-    lateral_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.family not in PLANNER_FAMILIES:

@@ -15,25 +15,12 @@ from train.pipeline import Batch
 from train.state import TrainState
 
 
-def trajectory_loss(
-    poses: jax.Array, target: jax.Array, lateral_weight: float = 0.0
-) -> jax.Array:
+def trajectory_loss(poses: jax.Array, target: jax.Array) -> jax.Array:
     """Mean L1 over poses and (x, y, heading), TransFuser's trajectory loss.
 
-    lateral_weight > 0: the position error is measured in the frame of each target pose
-    (along its heading and across it), and the cross-track part counts `lateral_weight`
-    times: mean(|along| + lateral_weight |across| + |heading|) / 3. With weight 1 this is
-    the same L1 in rotated axes.
     poses, target: float32 [B, P, 3] -> scalar.
     """
-    error = poses - target
-    if lateral_weight <= 0:
-        return jnp.mean(jnp.abs(error))
-    cos, sin = jnp.cos(target[..., 2]), jnp.sin(target[..., 2])
-    along = cos * error[..., 0] + sin * error[..., 1]
-    across = cos * error[..., 1] - sin * error[..., 0]
-    total = jnp.abs(along) + jnp.float32(lateral_weight) * jnp.abs(across) + jnp.abs(error[..., 2])
-    return jnp.mean(total) / 3.0
+    return jnp.mean(jnp.abs(poses - target))
 
 
 def bev_loss(logits: jax.Array, labels: jax.Array) -> jax.Array:
@@ -84,7 +71,6 @@ def make_train_step(
     from train.planners.gtrs import TrajectoryScorer
 
     bev_weight = float(getattr(getattr(model, "config", None), "bev_weight", 0.0))
-    lateral_weight = float(getattr(getattr(model, "config", None), "lateral_weight", 0.0))
     sigma = model.vocabulary.sigma if isinstance(model, TrajectoryScorer) else None
     return functools.partial(
         train_step,
@@ -92,7 +78,6 @@ def make_train_step(
         tx=tx,
         lora_scale=lora_scale,
         bev_weight=bev_weight,
-        lateral_weight=lateral_weight,
         imitation_sigma=sigma,
     )
 
@@ -105,7 +90,6 @@ def train_step(
     tx: optax.GradientTransformation,
     lora_scale: float = 1.0,
     bev_weight: float = 0.0,
-    lateral_weight: float = 0.0,
     imitation_sigma: float | None = None,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimisation step on `batch`; returns the new state and scalar metrics. With
@@ -138,7 +122,7 @@ def train_step(
         )
         if imitation_sigma is None:
             poses, aux = outputs
-            loss = trajectory_loss(poses, batch.target, lateral_weight)
+            loss = trajectory_loss(poses, batch.target)
             extra = {}
             if bev_weight > 0:
                 logits = aux.pop("bev_logits")
