@@ -324,6 +324,21 @@ def headroom_records(
     return records
 
 
+def distance_table(
+    config: DemoConfig, splits: dict[str, pathlib.Path], records: Sequence[Evaluation]
+) -> report.Table:
+    """Table 1's paired differences on test within bins of the logged driver's 4 s
+    distance against the raster's range (`eval.headroom.by_distance`)."""
+    from eval import runner
+
+    blind = BLIND.label if BLIND in config.models else None
+    split = runner.ScoredSplit.open(splits[HEADROOM_SPLIT], name=HEADROOM_SPLIT)
+    contrasts = report.table1_contrasts(
+        records, split=HEADROOM_SPLIT, baseline=BASELINE.label, blind=blind
+    )
+    return headroom.by_distance(records, split, contrasts)
+
+
 def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[report.Table]:
     """The paper's tables from the records: Table 1 on test and navhard, Table 3 and 4 on
     navhard, Table 5 on val (the rows whose models this size trains), each followed by
@@ -528,6 +543,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     t = lap("evaluation", t)
     tables = make_tables(config, records)
+    tables.append(distance_table(config, splits, records))
     out = runs_dir / "report"
     path = report_files.write_report(out, tables, records)
     figures = scene_figures(config, splits, runs_dir / "evaluations", out)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import pathlib
 import sys
 from collections.abc import Mapping, Sequence
@@ -237,6 +238,65 @@ def tables(
     ]
 
 
+def distance_edges(split: runner.ScoredSplit) -> tuple[float, ...]:
+    """Bin edges (m) of the logged 4 s distance: 0, half the onboard raster's forward
+    range, the range, 1.5 times it, and beyond (the split's `observation.range_m`)."""
+    reach = float(split.split.manifest["config"]["observation"]["range_m"])
+    return (0.0, 0.5 * reach, reach, 1.5 * reach, math.inf)
+
+
+def by_distance(
+    records: Sequence[report.Evaluation],
+    split: runner.ScoredSplit,
+    contrasts: Sequence[report.Contrast],
+) -> report.Table:
+    """`contrasts` (nominal, on a one-stage split) within bins of how far the logged
+    driver gets in 4 s (`distance_edges`): whether a planner's edge is where its
+    observation reaches or beyond. Each row is a paired difference over that bin's tokens."""
+    if split.two_stage:
+        raise ValueError("the distance breakdown is for one-stage splits (units are tokens)")
+    human = runner.reference_plans(split, report.HUMAN_LOG)
+    # A one-stage record's units are the split's scored tokens, in order
+    # (`runner.unit_scores`).
+    reach = np.linalg.norm(human[split.scored, -1, :2], axis=-1)
+    mine = [r for r in records if r.split == split.name]
+    for record in mine:
+        if len(record.units) != len(reach):
+            raise ValueError(
+                f"record {record.planner!r} seed {record.seed} on {split.name!r} has "
+                f"{len(record.units)} units; the split scores {len(reach)} tokens"
+            )
+    edges = distance_edges(split)
+    rows = []
+    notes: tuple[str, ...] = ()
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        inside = (reach >= low) & (reach < high)
+        if not inside.any():
+            continue
+        kept = [_restricted(r, inside) for r in mine]
+        part = report.paired_table(kept, contrasts, name="", title="")
+        where = f"{low:.0f}-{high:.0f} m" if math.isfinite(high) else f">= {low:.0f} m"
+        rows += [(f"{row[0]}, {where}", *row[1:]) for row in part.rows]
+        notes = part.notes[:2]
+    return report.Table(
+        name=f"distance_{split.name}_paired",
+        title=f"Paired differences on {split.name} by the logged driver's 4 s distance "
+        f"(the raster reaches {edges[2]:.0f} m ahead)",
+        header=("Comparison", "Difference", "Relative", "Verdict", "Units", "Seeds"),
+        rows=tuple(rows),
+        notes=notes,
+    )
+
+
+def _restricted(record: report.Evaluation, keep: np.ndarray) -> report.Evaluation:
+    """The record with only the per-unit scores where `keep` (bool, per unit) is set."""
+    return dataclasses.replace(
+        record,
+        units=tuple(u for u, k in zip(record.units, keep, strict=True) if k),
+        unit_scores=tuple(v for v, k in zip(record.unit_scores, keep, strict=True) if k),
+    )
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m eval.headroom",
@@ -252,6 +312,12 @@ def parser() -> argparse.ArgumentParser:
         action="append",
         required=True,
         help="planner label as in the tables (repeat for several), e.g. 'LTF'",
+    )
+    p.add_argument(
+        "--by-distance",
+        action="store_true",
+        help="also each planner minus the first within bins of the logged 4 s distance "
+        "(one-stage splits)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
@@ -274,8 +340,20 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    if args.by_distance and split.two_stage:
+        print("error: --by-distance needs a one-stage split", file=sys.stderr)
+        return 2
     records = evaluate(split, plans, progress=not args.quiet)
-    for t in tables(records, split.name, args.planner):
+    out = tables(records, split.name, args.planner)
+    if args.by_distance:
+        first, *others = args.planner
+        nominal = condition_name("planned")
+        pairs = [
+            report.Contrast.pair(f"{p} - {first}", split.name, (p, nominal), (first, nominal))
+            for p in others
+        ]
+        out.append(by_distance(records, split, pairs))
+    for t in out:
         print(report.to_text(t))
         print()
     return 0

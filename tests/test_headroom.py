@@ -1,5 +1,6 @@
 """The headroom variants: hand-computed poses, then real scoring on a tiny SUMO split."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -137,3 +138,36 @@ def test_records_tables_and_command_line(split, tmp_path, capsys):
     assert "no saved plans of 'Nobody'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown headroom variant"):
         headroom.condition_name("sideways")
+
+
+def test_distance_bins_split_the_tokens_and_pair_within_them(split):
+    human = runner.reference_plans(split, report.HUMAN_LOG)
+    shifted = human.copy()
+    shifted[..., 1] += np.linspace(0.0, 3.0, human.shape[1])
+    records = [
+        runner.summarise(split, runner.score_plans(split, plans), planner=label)
+        for label, plans in (("Human", human), ("Drift", shifted))
+    ]
+    contrast = report.Contrast.pair(
+        "Drift - Human", "test", ("Drift", "nominal"), ("Human", "nominal")
+    )
+    table = headroom.by_distance(records, split, [contrast])
+    edges = headroom.distance_edges(split)
+    assert edges[2] == split.split.manifest["config"]["observation"]["range_m"]
+    reach = np.linalg.norm(human[split.scored, -1, :2], axis=-1)
+    drift, base = (np.array(r.unit_scores) for r in records[::-1])
+    units = 0
+    for row in table.rows:
+        assert row[0].startswith("Drift - Human, ")
+        where = row[0].split(", ")[1]
+        low = float(where.split("-")[0].split(" ")[-1])
+        k = edges.index(low)
+        inside = (reach >= edges[k]) & (reach < edges[k + 1])
+        assert int(row[4]) == inside.sum()
+        expected = np.mean(drift[inside]) - np.mean(base[inside])
+        assert row[1].interval.estimate == pytest.approx(expected, abs=1e-12)
+        units += int(row[4])
+    assert units == len(split.scored)
+    short = [dataclasses.replace(records[0], units=records[0].units[:-1])]
+    with pytest.raises(ValueError, match="units; the split scores"):
+        headroom.by_distance(short, split, [contrast])
