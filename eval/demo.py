@@ -391,7 +391,8 @@ def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[repor
         ),
     ]
     rows = [(d, c, m.label) for d, c, m in config.ablation_rows]
-    tables.append(report.table5(records, split="val", baseline=base, groups=rows))
+    if rows:  # a size without ablations (e.g. `--models blind,oracle`) has no Table 5
+        tables.append(report.table5(records, split="val", baseline=base, groups=rows))
     tables += paired(
         report.table5_contrasts(split="val", baseline=base, reference=full, groups=rows),
         "table5_val_paired",

@@ -58,6 +58,15 @@ def test_select_keeps_the_references_and_refuses_what_the_size_lacks():
     with pytest.raises(ValueError, match="positive"):
         full.select(steps=0)
     assert demo.main(["--seeds", "x"]) == 2 and demo.main(["--models", "nope"]) == 2
+    # Without ablations there is no Table 5 (rather than an empty one).
+    records = [
+        _record(label, split, condition.name, seed, 0.5)
+        for label, split, chosen in demo.evaluation_plan(table1)
+        for seed in table1.seeds
+        for condition in chosen
+    ]
+    names = {t.name for t in demo.make_tables(table1, records)}
+    assert "table1_test" in names and not any(n.startswith("table5") for n in names)
 
 
 def test_configs_carry_their_table_labels():
