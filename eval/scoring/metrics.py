@@ -411,6 +411,31 @@ def time_to_collision(
     return scores
 
 
+def _centerline_near(
+    centerline: shapely.LineString, points: np.ndarray, margin: float
+) -> shapely.LineString | None:
+    """The stretch of ``centerline`` from its first to its last segment that comes within
+    ``margin`` [m] of the bounding box of ``points`` (..., 2); None if no segment does.
+
+    A point's distance to it equals its distance to the whole line wherever that is below
+    ``margin`` (the nearest segment is inside the stretch; GEOS takes the same minimum
+    over the same segments) and is at least as large elsewhere, so a test
+    ``distance > limit`` with ``limit < margin`` gives the same answer on both lines.
+    """
+    vertices = shapely.get_coordinates(centerline)
+    flat = points.reshape(-1, 2)
+    low, high = flat.min(axis=0) - margin, flat.max(axis=0) + margin
+    start, end = vertices[:-1], vertices[1:]
+    near = np.flatnonzero(
+        (np.maximum(start, end) >= low).all(axis=1) & (np.minimum(start, end) <= high).all(axis=1)
+    )
+    if len(near) == 0:
+        return None
+    if near[0] == 0 and near[-1] == len(start) - 1:
+        return centerline
+    return shapely.LineString(vertices[near[0] : near[-1] + 2])
+
+
 def lane_keeping(
     coords: np.ndarray, context: MapContext, areas: EgoAreas, config: ScoringConfig
 ) -> np.ndarray:
@@ -420,8 +445,11 @@ def lane_keeping(
     the count.
     """
     centre = coords[:, :, CENTER]
-    distance = shapely.distance(context.centerline, shapely.points(centre))
-    exceeds = distance > config.lane_keeping_deviation_limit
+    limit = config.lane_keeping_deviation_limit
+    exceeds = np.ones(centre.shape[:2], dtype=bool)
+    line = _centerline_near(context.centerline, centre, limit + 1.0)
+    if line is not None:
+        exceeds = shapely.distance(line, shapely.points(centre)) > limit
     required = int(np.ceil(config.lane_keeping_horizon_window / config.dt - 1e-9))
     # Run length of off-centre steps: steps outside intersections count (exceeding) or
     # reset it (not exceeding); steps inside carry it unchanged.
