@@ -112,6 +112,10 @@ class EgoAreas:
     centre_in_intersection: np.ndarray
     rear_axle_in_intersection: np.ndarray
 
+    def rows(self, index: slice | np.ndarray) -> EgoAreas:
+        """The areas of the rows selected by ``index``."""
+        return EgoAreas(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
 
 # Point index of the rear axle in the map-area tests (after the 4 corners and the centre).
 REAR_AXLE = CENTER + 1
@@ -157,26 +161,14 @@ def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> Eg
     # Only the tests a flag below reads: corners against every polygon, the centre against
     # on-route lanes and intersections, the rear axle against intersections; and only
     # points inside the polygon's bounds (a point outside them is never strictly inside).
-    pair_bounds = bounds[pair_polygon]
-    corner_xy = corners[pair_box]  # (pairs, 4, 2)
-    pair, corner = np.nonzero(_in_bounds(corner_xy, pair_bounds[:, None]))
-    box_parts, which_parts, polygon_parts = [pair_box[pair]], [corner], [pair_polygon[pair]]
-    xy_parts = [corner_xy[pair, corner]]
-    for which_point, points, wanted in (
-        (CENTER, coords[:, :, CENTER].reshape(-1, 2), context.on_route | context.is_intersection),
-        (REAR_AXLE, states[:, :, :2].reshape(-1, 2), context.is_intersection),
-    ):
-        chosen = np.flatnonzero(wanted[pair_polygon])
-        xy = points[pair_box[chosen]]
-        keep = _in_bounds(xy, pair_bounds[chosen])
-        chosen, xy = chosen[keep], xy[keep]
-        box_parts.append(pair_box[chosen])
-        which_parts.append(np.full(len(chosen), which_point))
-        polygon_parts.append(pair_polygon[chosen])
-        xy_parts.append(xy)
-    box_index, which, polygon_index, xy = (
-        np.concatenate(parts) for parts in (box_parts, which_parts, polygon_parts, xy_parts)
-    )
+    points = np.concatenate([coords[:, :, :5], states[:, :, None, :2]], axis=2).reshape(-1, 6, 2)
+    wanted = np.ones((len(near), 6), dtype=bool)
+    wanted[:, CENTER] = (context.on_route | context.is_intersection)[near]
+    wanted[:, REAR_AXLE] = context.is_intersection[near]
+    pair_xy = points[pair_box]  # (pairs, 6, 2)
+    tested = wanted[pair_near] & _in_bounds(pair_xy, near_bounds[pair_near][:, None])
+    pair, which = np.nonzero(tested)
+    box_index, polygon_index, xy = pair_box[pair], pair_polygon[pair], pair_xy[pair, which]
     inside = shapely.contains_xy(context.polygons[polygon_index], xy[:, 0], xy[:, 1])
     box_index, which, polygon_index = box_index[inside], which[inside], polygon_index[inside]
     num_polygons = len(context.is_lane)
@@ -483,6 +475,73 @@ class RowMetrics:
         return RowMetrics(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 
+@dataclass(frozen=True, eq=False)
+class RowGeometry:
+    """What the sub-metrics read of simulated states (B, T, 11) that depends on the map
+    alone, not on the objects, the lights or the history: the ego boxes, their map areas,
+    and DAC, DDC, raw progress and LK (each (B,)). Rows are independent, so the rows of
+    several evaluations can be computed in one call and selected afterwards."""
+
+    states: np.ndarray
+    coords: np.ndarray
+    areas: EgoAreas
+    dac: np.ndarray
+    ddc: np.ndarray
+    progress: np.ndarray
+    lk: np.ndarray
+
+    def rows(self, index: slice | np.ndarray) -> RowGeometry:
+        """The geometry of the rows selected by ``index``."""
+        return RowGeometry(
+            **{
+                f.name: getattr(self, f.name).rows(index)
+                if f.name == "areas"
+                else getattr(self, f.name)[index]
+                for f in fields(self)
+            }
+        )
+
+
+def stage_clock(timings: dict[str, float] | None) -> float:
+    """CPU seconds now when ``timings`` are collected, else 0 (the clock is not read)."""
+    return process_time() if timings is not None else 0.0
+
+
+def _ticker(timings: dict[str, float] | None, prefix: str):
+    def tick(name: str, start: float) -> float:
+        if timings is None:
+            return 0.0
+        now = process_time()
+        timings[prefix + name] = timings.get(prefix + name, 0.0) + now - start
+        return now
+
+    return tick
+
+
+def row_geometry(
+    states: np.ndarray,
+    context: MapContext,
+    config: ScoringConfig,
+    timings: dict[str, float] | None = None,
+    prefix: str = "",
+) -> RowGeometry:
+    """The map-only part of ``evaluate_rows`` for states (B, T, 11) (``timings`` as
+    there)."""
+    tick = _ticker(timings, prefix)
+    start = stage_clock(timings)
+    coords = ego_coords(states, config.vehicle)
+    areas = ego_areas(states, coords, context)
+    start = tick("map_areas", start)
+    dac = drivable_area_compliance(areas)
+    ddc = driving_direction_compliance(coords, areas, config)
+    start = tick("dac_ddc", start)
+    progress = raw_progress(coords, context)
+    start = tick("ep", start)
+    lk = lane_keeping(coords, context, areas, config)
+    tick("lk", start)
+    return RowGeometry(states, coords, areas, dac, ddc, progress, lk)
+
+
 def evaluate_rows(
     states: np.ndarray,
     context: MapContext,
@@ -493,38 +552,27 @@ def evaluate_rows(
     timings: dict[str, float] | None = None,
     prefix: str = "",
     with_history: np.ndarray | None = None,
+    geometry: RowGeometry | None = None,
 ) -> RowMetrics:
     """All per-row sub-metrics of simulated states (B, T, 11).
 
     ``tracks`` and ``red`` must cover the T steps; ``history`` (H, 11) are the logged
     states before t = 0 used by HC, for the rows where ``with_history`` (B,) bool is
-    True (None: all rows). ``timings`` (optional) accumulates seconds per stage under
-    ``prefix + stage``.
+    True (None: all rows). ``geometry``: ``row_geometry`` of these states when already
+    computed (None: computed here). ``timings`` (optional) accumulates seconds per stage
+    under ``prefix + stage``.
     """
-
-    def tick(name: str, start: float) -> float:
-        now = process_time()
-        if timings is not None:
-            timings[prefix + name] = timings.get(prefix + name, 0.0) + now - start
-        return now
-
-    start = process_time()
-    coords = ego_coords(states, config.vehicle)
-    areas = ego_areas(states, coords, context)
-    start = tick("map_areas", start)
+    if geometry is None:
+        geometry = row_geometry(states, context, config, timings, prefix)
+    tick = _ticker(timings, prefix)
+    coords, areas = geometry.coords, geometry.areas
+    start = stage_clock(timings)
     nc = no_at_fault_collision(states, coords, tracks, areas, config)
     start = tick("nc", start)
-    dac = drivable_area_compliance(areas)
-    ddc = driving_direction_compliance(coords, areas, config)
-    start = tick("dac_ddc", start)
     tlc = traffic_light_compliance(coords, context, red)
     start = tick("tlc", start)
-    progress = raw_progress(coords, context)
-    start = tick("ep", start)
     ttc = time_to_collision(states, coords, tracks, areas, config)
     start = tick("ttc", start)
-    lk = lane_keeping(coords, context, areas, config)
-    start = tick("lk", start)
     if with_history is None or history is None or with_history.all():
         hc = history_comfort(states, history, config)
     else:
@@ -532,7 +580,16 @@ def evaluate_rows(
         hc[with_history] = history_comfort(states[with_history], history, config)
         hc[~with_history] = history_comfort(states[~with_history], None, config)
     tick("hc", start)
-    return RowMetrics(nc=nc, dac=dac, ddc=ddc, tlc=tlc, progress=progress, ttc=ttc, lk=lk, hc=hc)
+    return RowMetrics(
+        nc=nc,
+        dac=geometry.dac,
+        ddc=geometry.ddc,
+        tlc=tlc,
+        progress=geometry.progress,
+        ttc=ttc,
+        lk=geometry.lk,
+        hc=hc,
+    )
 
 
 def ego_progress(progress: np.ndarray, multiplier: np.ndarray, config: ScoringConfig) -> np.ndarray:
@@ -551,6 +608,7 @@ def ego_progress(progress: np.ndarray, multiplier: np.ndarray, config: ScoringCo
 __all__ = [
     "EgoAreas",
     "MapContext",
+    "RowGeometry",
     "RowMetrics",
     "drivable_area_compliance",
     "driving_direction_compliance",
@@ -562,6 +620,7 @@ __all__ = [
     "prepare_map",
     "raw_progress",
     "red_light_states",
+    "row_geometry",
     "time_to_collision",
     "traffic_light_compliance",
 ]

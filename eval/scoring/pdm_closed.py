@@ -24,7 +24,7 @@ from eval.scoring.geometry import (
     quads_intersect,
     subset_tracks,
 )
-from eval.scoring.metrics import MapContext, ego_progress, evaluate_rows
+from eval.scoring.metrics import MapContext, RowGeometry, ego_progress, evaluate_rows
 from eval.scoring.simulation import State, absolute_to_relative, simulate, wrap_angle
 
 # PDM-Closed's forecasts advance in 0.2 s samples (PDMObservation observation_sample_res 2).
@@ -414,19 +414,28 @@ def select_proposal(
     context: MapContext,
     config: ScoringConfig,
     timings: dict[str, float] | None = None,
+    geometry: RowGeometry | None = None,
 ) -> PdmClosedResult:
     """Score the simulated proposals (15, S, 11) (EPDMS without EC) and pick the best.
 
     ``states`` are the proposals' first ``selection_steps(config)`` poses simulated;
     ``history`` (H, 11) enters HC only with ``config.pdm_selection_with_history_5s``
     (NAVSIM's PDM-Closed scores without history: HC 1). Ties go to the lowest index, as
-    NAVSIM's argmax. ``timings`` (optional) accumulates seconds per metric under
-    "reference_<metric>".
+    NAVSIM's argmax. ``geometry``: ``row_geometry`` of ``states`` when already computed.
+    ``timings`` (optional) accumulates seconds per metric under "reference_<metric>".
     """
     if not config.pdm_selection_with_history_5s:
         history = None
     rows = evaluate_rows(
-        states, context, proposals.forecast, proposals.red, history, config, timings, "reference_"
+        states,
+        context,
+        proposals.forecast,
+        proposals.red,
+        history,
+        config,
+        timings,
+        "reference_",
+        geometry=geometry,
     )
     ep = ego_progress(rows.progress, rows.multiplier, config)
     weights = (

@@ -32,6 +32,8 @@ from eval.scoring.metrics import (
     evaluate_rows,
     prepare_map,
     red_light_states,
+    row_geometry,
+    stage_clock,
 )
 from eval.scoring.pdm_closed import (
     PdmProposals,
@@ -159,9 +161,10 @@ def _metrics(rows: RowMetrics, index: int, ep: float, ec: float = math.nan) -> M
 
 
 def _tick(timings: dict[str, float] | None, name: str, start: float) -> float:
+    if timings is None:
+        return 0.0
     now = process_time()
-    if timings is not None:
-        timings[name] = timings.get(name, 0.0) + now - start
+    timings[name] = timings.get(name, 0.0) + now - start
     return now
 
 
@@ -268,7 +271,7 @@ def _finish(
             config,
             timings,
         )
-    clock = process_time()
+    clock = stage_clock(timings)
     reference = prepared.rows
     reference_progress, reference_multiplier = reference.progress[0], reference.multiplier[0]
     multiplier = rows.multiplier
@@ -339,7 +342,7 @@ def _score_chunk(
     proposals: dict[int, PdmProposals] = {}
     agents: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
     for index, scene in enumerate(scenes):
-        clock = process_time()
+        clock = stage_clock(timings)
         ready = prepared[index]
         try:
             poses = validate_poses("poses", plans[index], config.num_plan_poses)
@@ -370,7 +373,7 @@ def _score_chunk(
             results[index] = _invalid(ready if ready is not None else scene, error)
 
     # PDM-Closed's IDM roll-outs of all tokens in one loop.
-    clock = process_time()
+    clock = stage_clock(timings)
     if proposal_setups:
         stations = idm_rollout([setup.problem for setup in proposal_setups.values()], config)
         for index, rollout in zip(proposal_setups, stations, strict=True):
@@ -476,17 +479,41 @@ def _prepared_from(
     agent's metrics (None without ``agent_states``)."""
     short = proposal_states[0]
     long = proposal_states[-1]
-    selection = long if config.pdm_selection_with_history_5s else short
-    chosen = select_proposal(proposals, selection, setup.history, setup.context, config, timings)
+    # The map-only metrics of the 4 s proposals, the human log and the agent in one call
+    # (rows are independent; the objects and lights differ: PDM-Closed's forecast for the
+    # proposals, the log for the others).
+    others = [human_states] if agent_states is None else [human_states, agent_states]
+    count = len(short)
+    geometry = row_geometry(
+        np.concatenate([short, np.stack(others)]), setup.context, config, timings, "reference_"
+    )
+    if config.pdm_selection_with_history_5s:
+        chosen = select_proposal(proposals, long, setup.history, setup.context, config, timings)
+    else:
+        chosen = select_proposal(
+            proposals,
+            short,
+            setup.history,
+            setup.context,
+            config,
+            timings,
+            geometry.rows(slice(0, count)),
+        )
     # The reference row: the selected proposal's 4 s poses simulated (NAVSIM re-simulates
     # the metric cache's trajectory over the 4 s horizon), or its 5 s simulation cut.
     if config.ep_reference_cut_5s:
         reference_states = long[chosen.best, : config.num_steps]
+        rows_geometry = row_geometry(
+            np.concatenate([reference_states[None], np.stack(others)]),
+            setup.context,
+            config,
+            timings,
+            "human_reference_",
+        )
     else:
         reference_states = short[chosen.best]
-    stacked = [reference_states, human_states]
-    if agent_states is not None:
-        stacked.append(agent_states)
+        rows_geometry = geometry.rows(np.array([chosen.best, *range(count, count + len(others))]))
+    stacked = [reference_states, *others]
     # NAVSIM scores the human log alone and without history.
     with_history = np.ones(len(stacked), dtype=bool)
     with_history[1] = config.human_hc_with_history
@@ -500,6 +527,7 @@ def _prepared_from(
         timings,
         "human_reference_",
         with_history,
+        rows_geometry,
     )
     agent_rows = rows.rows(slice(2, 3)) if agent_states is not None else None
     prepared = PreparedToken(
@@ -676,7 +704,7 @@ def score_candidates(
     rows: list[TokenScore] = []
     for begin in range(0, len(plans), batch_size):
         chunk = plans[begin : begin + batch_size]
-        clock = process_time()
+        clock = stage_clock(timings)
         count = len(chunk)
         references = [_reference_poses_many(prepared.start, chunk, config)]
         starts = [np.broadcast_to(prepared.start, (count, NUM_STATE))]
