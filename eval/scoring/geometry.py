@@ -143,7 +143,7 @@ def _tracks(objects: Objects, states: np.ndarray, valid: np.ndarray) -> Tracks:
         size=np.asarray(objects.size, dtype=np.float64),
         velocity=states[..., 3:5],
         valid=valid,
-        is_agent=np.isin(kinds, [k.value for k in AGENT_KINDS]),
+        is_agent=(kinds[..., None] == np.array([k.value for k in AGENT_KINDS])).any(axis=-1),
         is_static=kinds == ObjectKind.STATIC.value,
         first_speed=np.where(valid.any(axis=1), speed[np.arange(len(valid)), first], 0.0),
     )

@@ -186,7 +186,8 @@ def _polygons(name: str, value: object) -> None:
     if array.ndim != 1:
         raise ValueError(f"{name} must be a 1-D array of shapely Polygons, got shape {array.shape}")
     try:  # one vectorised check; the loop below only runs to name the first bad entry
-        if np.all(np.isin(shapely.get_type_id(array), _POLYGON_TYPE_IDS)):
+        types = shapely.get_type_id(array)  # (np.isin is slow on arrays this small)
+        if np.all((types == _POLYGON_TYPE_IDS[0]) | (types == _POLYGON_TYPE_IDS[1])):
             return
     except TypeError:
         pass
@@ -259,7 +260,7 @@ def validate_scene(scene: Scene, horizon: float = 4.0) -> None:
     if len(set(objects.ids)) != num:
         raise ValueError("objects.ids must be unique")
     kinds = _finite("objects.kinds", objects.kinds, (num,))
-    if num and not np.all(np.isin(kinds, [k.value for k in ObjectKind])):
+    if num and not np.all((kinds[:, None] == np.array([k.value for k in ObjectKind])).any(axis=1)):
         raise ValueError(f"objects.kinds must be ObjectKind values 0..3, got {np.unique(kinds)}")
     _finite("objects.pose", objects.pose, (num, steps, 3))
     size = _finite("objects.size", objects.size, (num, 2))

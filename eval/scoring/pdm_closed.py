@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 from eval.scoring.config import ScoringConfig
 from eval.scoring.geometry import (
     Tracks,
+    box_corners,
     constant_velocity_tracks,
     ego_coords,
     quads_intersect,
@@ -337,9 +338,11 @@ def proposal_setup(
     # Objects already touching the ego at t = 0 are ignored (PDM's collided tracks).
     ego_box = ego_coords(start_state, config.vehicle)[:4]
     if forecast.pose.shape[0]:
-        object_boxes = forecast.corners[:, 0]
+        # Step 0 only: the forecast's corners at every step are computed once, when scored.
+        object_boxes = box_corners(forecast.pose[:, 0], forecast.size[:, 0], forecast.size[:, 1])
         touching = quads_intersect(np.broadcast_to(ego_box, object_boxes.shape), object_boxes)
-        forecast = subset_tracks(forecast, ~touching)
+        if touching.any():
+            forecast = subset_tracks(forecast, ~touching)
     # Red lights the ego is already inside are ignored too.
     ego_polygon = shapely.Polygon(ego_box)
     keep_light = np.array(

@@ -96,9 +96,9 @@ def human_filter(agent: Metrics, human: Metrics) -> Metrics:
     return Metrics(**values)
 
 
-def start_state(ego: EgoHistory, time: float, config: ScoringConfig) -> np.ndarray:
+def start_state(ego: EgoHistory, time: float | np.ndarray, config: ScoringConfig) -> np.ndarray:
     """The ego state (11,) a simulation starts from at ``time`` [s] (0, or -0.5 for EC's
-    previous plan).
+    previous plan); (N, 11) for an array of N times.
 
     NAVSIM builds it from the log's EgoStatus (``ego_status_to_ego_state``): pose,
     velocity and acceleration only, so steering angle, yaw rate and yaw acceleration are
@@ -106,7 +106,7 @@ def start_state(ego: EgoHistory, time: float, config: ScoringConfig) -> np.ndarr
     """
     state = initial_state(ego, time)
     if not config.start_log_steering:
-        state[[State.STEER, State.YAW_RATE, State.YAW_ACCEL]] = 0.0
+        state[..., [State.STEER, State.YAW_RATE, State.YAW_ACCEL]] = 0.0
     return state
 
 
@@ -225,10 +225,9 @@ def _setup(scene: Scene, config: ScoringConfig, context: MapContext | None) -> _
     validate_scene(scene, config.horizon)
     steps = config.num_steps
     offset = config.ec_frame_offset * config.dt
-    previous_start = None
-    if float(scene.ego.times[0]) <= -offset + 1e-9:
-        previous_start = start_state(scene.ego, -offset, config)
-    start = start_state(scene.ego, 0.0, config)
+    start, previous_start = start_state(scene.ego, np.array([0.0, -offset]), config)
+    if float(scene.ego.times[0]) > -offset + 1e-9:
+        previous_start = None
     return _Setup(
         scene=scene,
         context=context or prepare_map(scene),
