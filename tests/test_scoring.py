@@ -13,7 +13,7 @@ from eval.scoring import synthetic as syn
 from eval.scoring.config import ScoringConfig
 from eval.scoring.geometry import ego_coords
 from eval.scoring.inputs import Scene
-from eval.scoring.metrics import EgoAreas, ego_areas, lane_keeping, prepare_map
+from eval.scoring.metrics import EgoAreas, ego_areas, farther_than, lane_keeping, prepare_map
 from eval.scoring.score import epdms, pdm_closed_plan
 from eval.scoring.simulation import State
 
@@ -375,6 +375,31 @@ def test_lane_keeping_equals_a_step_by_step_count_on_random_patterns() -> None:
                 expected[row] = 0.0
     np.testing.assert_array_equal(lane_keeping(coords, context, areas, CONFIG), expected)
     assert 0 < expected.sum() < rows  # both outcomes occur
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (391_000.0, 5_820_000.0)])
+def test_farther_than_equals_shapely_distances(offset: tuple[float, float]) -> None:
+    # A winding centerline with a repeated vertex (a zero-length segment), and points
+    # near it, far from it and exactly at the limit of a straight stretch.
+    rng = np.random.default_rng(3)
+    x = np.linspace(0.0, 120.0, 61)
+    vertices = np.stack([x, 6.0 * np.sin(x / 15.0)], axis=-1)
+    vertices = np.insert(vertices, 10, vertices[10], axis=0) + offset
+    line = shapely.LineString(vertices)
+    limit = 0.5
+    scattered = vertices[rng.integers(0, len(vertices), 3000)] + rng.normal(0.0, 1.0, (3000, 2))
+    straight = np.array([[0.0, limit], [0.0, -limit], [1.0, 2.0], [300.0, 0.0]]) + offset
+    flat = shapely.LineString(np.array([[-5.0, 0.0], [5.0, 0.0]]) + offset)
+    for centerline, points in ((line, scattered), (flat, straight)):
+        expected = shapely.distance(centerline, shapely.points(points)) > limit
+        np.testing.assert_array_equal(farther_than(centerline, points, limit), expected)
+        grid = points[: 2 * (len(points) // 2)].reshape(-1, 2, 2)  # any leading shape
+        np.testing.assert_array_equal(
+            farther_than(centerline, grid, limit), expected[: grid.size // 2].reshape(-1, 2)
+        )
+    assert 0 < expected.sum() < len(expected)
+    # Points all far away from the line: every one is beyond the limit.
+    assert farther_than(line, np.array([[0.0, 500.0], [9.0, -400.0]]) + offset, limit).all()
 
 
 def test_map_areas_equal_point_by_point_shapely_tests() -> None:

@@ -248,7 +248,11 @@ def no_at_fault_collision(
     )
     if len(rows) == 0:
         return scores
-    # Type every contact at once (nuplan collision_utils order), then walk them in order.
+    # Walking the contacts in time order, an object's first contact decides: not at fault
+    # -> ignored afterwards; at fault -> its cost (the same for all its later contacts).
+    # So only the first contacts are typed (nuplan collision_utils order), all at once.
+    first = _first_contacts(rows, objects, len(tracks.ids))
+    rows, times, objects = rows[first], times[first], objects[first]
     ego = states[rows, times]
     speed = np.hypot(ego[:, State.VX], ego[:, State.VY])
     track_stopped = tracks.is_static[objects] | (
@@ -274,11 +278,7 @@ def no_at_fault_collision(
     value = np.where(
         tracks.is_agent[objects], config.agent_collision_score, config.static_collision_score
     )
-    # Walking the contacts in time order, an object's first contact decides: not at fault
-    # -> ignored afterwards; at fault -> its cost (the same for all its later contacts).
-    first = _first_contacts(rows, objects, len(tracks.ids))
-    decisive = first[at_fault[first]]
-    np.minimum.at(scores, rows[decisive], value[decisive])
+    np.minimum.at(scores, rows[at_fault], value[at_fault])
     return scores
 
 
@@ -386,6 +386,12 @@ def time_to_collision(
         object_valid.reshape(len(tracks.ids), -1),
     )
     time, which = np.divmod(flat, num_offsets)
+    # In time order, contacts while the ego is (nearly) stopped are skipped; an object's
+    # first other contact decides: a violation scores 0, otherwise it is ignored afterwards.
+    # So only those first contacts are judged.
+    moving = np.flatnonzero(speeds[rows, time] >= config.ttc_stopped_speed_threshold)
+    first = moving[_first_contacts(rows[moving], objects[moving], len(tracks.ids))]
+    rows, time, which, objects = rows[first], time[first], which[first], objects[first]
     angle = bearing(states[rows, time], tracks.pose[objects, time + offsets[which], :2])
     risky_area = (
         areas.multiple_lanes[rows, time]
@@ -395,37 +401,53 @@ def time_to_collision(
     violation = (angle < np.deg2rad(config.agent_ahead_angle_deg)) | (
         risky_area & ~(angle > np.deg2rad(config.agent_behind_angle_deg))
     )
-    # In time order, contacts while the ego is (nearly) stopped are skipped; an object's
-    # first other contact decides: a violation scores 0, otherwise it is ignored afterwards.
-    moving = np.flatnonzero(speeds[rows, time] >= config.ttc_stopped_speed_threshold)
-    first = moving[_first_contacts(rows[moving], objects[moving], len(tracks.ids))]
-    scores[rows[first[violation[first]]]] = 0.0
+    scores[rows[violation]] = 0.0
     return scores
 
 
-def _centerline_near(
-    centerline: shapely.LineString, points: np.ndarray, margin: float
-) -> shapely.LineString | None:
-    """The stretch of ``centerline`` from its first to its last segment that comes within
-    ``margin`` [m] of the bounding box of ``points`` (..., 2); None if no segment does.
+# Point-segment pairs up to which LK's distances are computed in numpy (GEOS beyond).
+NUMPY_DISTANCE_PAIRS = 200_000
 
-    A point's distance to it equals its distance to the whole line wherever that is below
-    ``margin`` (the nearest segment is inside the stretch; GEOS takes the same minimum
-    over the same segments) and is at least as large elsewhere, so a test
-    ``distance > limit`` with ``limit < margin`` gives the same answer on both lines.
+
+def farther_than(centerline: shapely.LineString, points: np.ndarray, limit: float) -> np.ndarray:
+    """Whether each point (..., 2) lies more than ``limit`` [m] from ``centerline``: bool
+    (...), the answer of ``shapely.distance(centerline, point) > limit``.
+
+    Only the stretch of the line from its first to its last segment within ``limit + 1``
+    m of the points' bounding box can hold the nearest segment of a point within the
+    limit, and GEOS takes the minimum over segments, so that stretch gives the same
+    answers. Distances to it are computed in numpy; the few points within a rounding
+    tolerance (1e-6 m) of the limit are decided by GEOS on the stretch.
     """
-    vertices = shapely.get_coordinates(centerline)
+    shape = points.shape[:-1]
     flat = points.reshape(-1, 2)
+    vertices = shapely.get_coordinates(centerline)
+    margin = limit + 1.0
     low, high = flat.min(axis=0) - margin, flat.max(axis=0) + margin
     start, end = vertices[:-1], vertices[1:]
     near = np.flatnonzero(
         (np.maximum(start, end) >= low).all(axis=1) & (np.minimum(start, end) <= high).all(axis=1)
     )
     if len(near) == 0:
-        return None
-    if near[0] == 0 and near[-1] == len(start) - 1:
-        return centerline
-    return shapely.LineString(vertices[near[0] : near[-1] + 2])
+        return np.ones(shape, dtype=bool)
+    first, last = near[0], near[-1] + 1
+    line = centerline
+    if first > 0 or last < len(start):
+        line = shapely.LineString(vertices[first : last + 1])
+    if len(flat) * (last - first) > NUMPY_DISTANCE_PAIRS:
+        return (shapely.distance(line, shapely.points(flat)) > limit).reshape(shape)
+    origin, segment = start[first:last], end[first:last] - start[first:last]  # (S, 2)
+    length2 = np.sum(segment**2, axis=-1)
+    relative = flat[:, None, :] - origin[None]  # (N, S, 2)
+    along = np.sum(relative * segment, axis=-1) / np.where(length2 > 0, length2, 1.0)
+    offset = relative - np.clip(along, 0.0, 1.0)[..., None] * segment
+    distance = np.sqrt(np.sum(offset**2, axis=-1).min(axis=1))
+    beyond = distance > limit
+    tolerance = 1e-6 + 1e-11 * float(np.abs(flat).max())
+    unsure = np.flatnonzero(np.abs(distance - limit) <= tolerance)
+    if len(unsure):
+        beyond[unsure] = shapely.distance(line, shapely.points(flat[unsure])) > limit
+    return beyond.reshape(shape)
 
 
 def lane_keeping(
@@ -436,12 +458,9 @@ def lane_keeping(
     Steps with the box centre inside an intersection are skipped without resetting
     the count.
     """
-    centre = coords[:, :, CENTER]
-    limit = config.lane_keeping_deviation_limit
-    exceeds = np.ones(centre.shape[:2], dtype=bool)
-    line = _centerline_near(context.centerline, centre, limit + 1.0)
-    if line is not None:
-        exceeds = shapely.distance(line, shapely.points(centre)) > limit
+    exceeds = farther_than(
+        context.centerline, coords[:, :, CENTER], config.lane_keeping_deviation_limit
+    )
     required = int(np.ceil(config.lane_keeping_horizon_window / config.dt - 1e-9))
     # Run length of off-centre steps: steps outside intersections count (exceeding) or
     # reset it (not exceeding); steps inside carry it unchanged.
