@@ -173,8 +173,13 @@ def _leading_obstacles(
         lateral_gap = np.abs(d[None] - offsets[:, None, None]) - half_lat[None]
         on_path[:, :, near] = (lateral_gap <= half_width) & tracks.valid[near].T[None]
     if red_polygons:
-        vertices = [shapely.get_coordinates(p.exterior) for p in red_polygons]
-        entry = np.array([path.project(v)[0].min() for v in vertices])
+        # Each light polygon's entry: the least station of its exterior's vertices (all
+        # polygons projected in one call).
+        rings = np.array([p.exterior for p in red_polygons], dtype=object)
+        vertices, polygon = shapely.get_coordinates(rings, return_index=True)
+        stations = path.project(vertices)[0]
+        entry = np.full(len(red_polygons), np.inf)
+        np.minimum.at(entry, polygon, stations)
         station = np.concatenate([station, np.broadcast_to(entry, (steps, len(entry)))], axis=1)
         speed = np.concatenate([speed, np.zeros((steps, len(entry)))], axis=1)
         on_path = np.concatenate(
