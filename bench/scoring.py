@@ -100,6 +100,7 @@ def main() -> None:
     parser.add_argument("--tokens", type=int, default=60)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
+    load_before = os.getloadavg()
     rng = np.random.default_rng(0)
     tokens = [build_scene(i, rng) for i in range(args.tokens)]
     scene0 = tokens[0][0]
@@ -166,7 +167,8 @@ def main() -> None:
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
         f"shapely {shapely.__version__}, cpu {platform.processor() or platform.machine()}, "
-        f"load avg {os.getloadavg()[0]:.1f}, fp32 matmul 512^3 {gflops:.0f} GFLOP/s"
+        f"load avg before / after {load_before[0]:.1f} / {os.getloadavg()[0]:.1f}, "
+        f"fp32 matmul 512^3 {gflops:.0f} GFLOP/s"
     )
     print(
         f"scene: {scene0.objects.num_objects} objects, {polygons} map polygons, "
@@ -175,24 +177,29 @@ def main() -> None:
     columns = ["full, token by token", "full, batched x32"]
     totals = {name: sum(stage_totals[name].values()) for name in columns}
     print(f"{'stage':<14}{'token by token ms':>18}{'share':>7}{'batched x32 ms':>16}{'share':>7}")
-    metrics = ["map_areas", "nc", "dac_ddc", "tlc", "ep", "ttc", "lk", "hc"]
 
-    def both(name: str) -> list[str]:  # agent row + (PDM-Closed choice, human) rows
+    def rows(name: str) -> list[str]:  # every prefix a metric is timed under
+        return [name, f"reference_{name}", f"human_reference_{name}"]
+
+    def scored(name: str) -> list[str]:  # agent row + (PDM-Closed choice, human) rows
         return [name, f"human_reference_{name}"]
 
     groups = {
         "prepare": ["prepare"],
         "simulation": ["simulation"],
         "ref:proposals": ["reference_proposals"],
-        "ref:scoring": [f"reference_{m}" for m in metrics],
-        "map areas": both("map_areas"),
-        "NC": both("nc"),
-        "DAC+DDC": both("dac_ddc"),
-        "TLC": both("tlc"),
-        "EP": both("ep"),
-        "TTC": both("ttc"),
-        "LK": both("lk"),
-        "HC": both("hc"),
+        "map areas": rows("map_areas"),
+        "DAC+DDC": rows("dac_ddc"),
+        "EP progress": rows("ep"),
+        "LK": rows("lk"),
+        "ref:NC": ["reference_nc"],
+        "ref:TLC": ["reference_tlc"],
+        "ref:TTC": ["reference_ttc"],
+        "ref:HC": ["reference_hc"],
+        "NC": scored("nc"),
+        "TLC": scored("tlc"),
+        "TTC": scored("ttc"),
+        "HC": scored("hc"),
         "EC": ["ec"],
     }
     per_token = len(tokens) * args.repeats
@@ -206,10 +213,13 @@ def main() -> None:
             )
         print(f"{label:<14}{''.join(cells)}")
     print(
-        "(CPU ms per token in each stage of the full score. ref:* = PDM-Closed: building"
-        " its 15 proposals, and scoring them; the metric rows score the agent, PDM-Closed's"
-        " choice and the human log; simulation runs all plans of a token (token by token)"
-        " or of 32 tokens (batched) in one loop)"
+        "(CPU ms per token in each stage of the full score. ref:proposals = building"
+        " PDM-Closed's 15 proposals; the map-only metrics (map areas, DAC, DDC, EP progress,"
+        " LK) of the 15 proposals, the human log and the agent are computed in one call;"
+        " ref:NC/TLC/TTC/HC score the proposals against PDM-Closed's forecast, the other"
+        " rows the agent, PDM-Closed's choice and the human log against the log;"
+        " simulation runs all plans of a token (token by token) or of 32 tokens (batched)"
+        " in one loop)"
     )
     print(f"{'mode':<24}{'tokens/s/core':>14}{'ms/token':>10}{'wall tok/s':>12}{'vs target':>11}")
     for name in modes:
@@ -221,10 +231,15 @@ def main() -> None:
     full = float(np.median(rates["full, token by token"]))
     fast = float(np.median(rates["full, batched x32"]))
     cached = float(np.median(rates["cached reference"]))
+
+    def verdict(rate: float) -> str:
+        return "met" if rate >= TARGET_TOKENS_PER_SECOND else "missed"
+
     print(
-        f"summary: full score {full:.1f} tokens/s per core token by token, {fast:.1f} batched"
-        f" ({fast / full:.2f}x), {cached:.1f} with the reference cached ({cached / full:.2f}x);"
-        f" target {TARGET_TOKENS_PER_SECOND:.0f} (CPU time, median of {args.repeats})"
+        f"summary: full score {full:.1f} tokens/s per core token by token ({verdict(full)}),"
+        f" {fast:.1f} batched ({verdict(fast)}, {fast / full:.2f}x), {cached:.1f} with the"
+        f" reference cached ({cached / full:.2f}x); target >= {TARGET_TOKENS_PER_SECOND:.0f}"
+        f" tokens/s per core for the full score (CPU time, median of {args.repeats})"
     )
 
 
