@@ -458,9 +458,8 @@ def parser() -> argparse.ArgumentParser:
         default="demo",
         choices=SIZES,
         help="demo (default, <= 20 min), full (every Table 5 configuration, the "
-        "blind and oracle planners, 3 seeds, powered splits, ~2.6 h for the LTF "
-        "family) or paper "
-        "(the paper's scale, for a GPU)",
+        "blind and oracle planners, 3 seeds, 3000 steps, powered splits, ~3 h for the "
+        "LTF family) or paper (the paper's scale, for a GPU)",
     )
     p.add_argument(
         "--network",

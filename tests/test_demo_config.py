@@ -24,10 +24,11 @@ def test_sizes_name_existing_configs_and_full_has_three_seeds():
         assert len(full.seeds) >= 3
         # Every Table 5 configuration is trained in the full and paper settings.
         assert {m for _, _, m in ABLATION_ROWS} <= set(full.models)
-    # `full` trains the demo's planner (same size and steps) on its own, powered splits:
-    # more of every evaluation split, generated before the same scene filters.
+    # `full` trains the demo's planner size for longer on its own, powered splits: more
+    # of every evaluation split, generated before the same scene filters.
     full = get_config("full")
-    assert (full.train_size, full.train_steps) == (demo_size.train_size, demo_size.train_steps)
+    assert full.train_size == demo_size.train_size and demo_size.train_steps is None
+    assert full.train_steps == 3000
     assert full.data != demo_size.data
     for plan in demo_size.splits:
         bigger = full.split(plan.name)
