@@ -49,7 +49,6 @@ import hashlib
 import json
 import os
 import pathlib
-import shutil
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -65,9 +64,11 @@ from eval.scoring.geometry import Tracks
 from eval.scoring.inputs import validate_poses
 from eval.scoring.metrics import RowMetrics
 from folders import (
-    checked_files,
-    remember_sha256,
-    sha256_file,
+    MANIFEST,
+    check_verify,
+    read_array_folder,
+    read_manifest,
+    write_array_folder,
     writer_lock,
 )
 from roads.navsim import FUTURE_POSES
@@ -78,7 +79,6 @@ FORMAT_VERSION = 1
 # builds scenes from splits) computes something else for the same split and config, so an
 # older cache is rebuilt instead of served.
 REFERENCE_VERSION = 1
-MANIFEST = "manifest.json"
 # Tokens per worker task: large enough that Ray's per-task cost (ms) is small against the
 # preparation (tens of ms per token).
 TILE = 64
@@ -448,14 +448,10 @@ def _check_target(out: pathlib.Path) -> None:
 def _current(out: pathlib.Path, key: dict) -> bool:
     """Whether `out` holds a finished cache of this key (manifest only)."""
     try:
-        manifest = json.loads((out / MANIFEST).read_text())
+        manifest = read_manifest(out, kind=FORMAT, version=FORMAT_VERSION)
     except (OSError, ValueError):
         return False
-    return (
-        manifest.get("format") == FORMAT
-        and manifest.get("format_version") == FORMAT_VERSION
-        and manifest.get("key") == key
-    )
+    return manifest.get("key") == key
 
 
 def _write(
@@ -466,20 +462,6 @@ def _write(
     split_dir: pathlib.Path,
 ) -> None:
     """Write the arrays and the manifest into a folder beside `out`, then swap it in."""
-    partial = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
-    files = {}
-    for name, array in arrays.items():
-        path = partial / f"{name}.npy"
-        np.save(path, array, allow_pickle=False)
-        digest = sha256_file(path)
-        files[path.name] = {
-            "sha256": digest,
-            "shape": list(array.shape),
-            "dtype": str(array.dtype),
-            "bytes": path.stat().st_size,
-        }
     status = arrays["status"]
     manifest = {
         "format": FORMAT,
@@ -494,19 +476,9 @@ def _write(
             "not_prepared": int(np.sum(status == NOT_PREPARED)),
             "polygons": int(len(arrays["polygon_offsets"]) - 1),
         },
-        "files": files,
     }
-    temporary = partial / f"{MANIFEST}.tmp"
-    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(temporary, partial / MANIFEST)
-    old = out.with_name(f".{out.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
-    if out.exists():
-        os.replace(out, old)
-    os.replace(partial, out)
-    shutil.rmtree(old, ignore_errors=True)
-    for name in files:  # the verdicts of the files at their final place
-        remember_sha256(out / name, files[name]["sha256"])
+    # The cache's manifest names its files with their suffix ("token.npy").
+    write_array_folder(out, {f"{name}.npy": array for name, array in arrays.items()}, manifest)
 
 
 # ----------------------------------------------------------------------------- read
@@ -690,34 +662,16 @@ def _not_prepared_row(
 
 
 def _read(directory: pathlib.Path, verify: str) -> MetricCache:
-    """Open a cache folder: files present, sizes (and sha256 with verify="full")."""
-    manifest_path = directory / MANIFEST
-    rebuild = "rebuild it with `python -m eval.metric_cache build --split SPLIT`"
-    if not manifest_path.is_file():
-        raise ValueError(
-            f"{directory} has no {MANIFEST}: not a metric cache, or its build "
-            f"did not finish; {rebuild}"
-        )
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except (ValueError, UnicodeDecodeError) as error:
-        raise ValueError(f"{manifest_path} is not valid JSON ({error}); {rebuild}") from None
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"{manifest_path}: format {manifest.get('format')!r} version "
-            f"{manifest.get('format_version')!r}; this code reads {FORMAT!r} "
-            f"v{FORMAT_VERSION}; {rebuild}"
-        )
-    arrays = {}
-    for file, path in checked_files(
-        directory, manifest, verify=verify, what="metric cache file", remedy=rebuild
-    ).items():
-        try:
-            arrays[file[: -len(".npy")]] = np.load(path, mmap_mode="r", allow_pickle=False)
-        except (ValueError, OSError) as error:
-            raise ValueError(
-                f"metric cache file {path} cannot be read ({error}); {rebuild}"
-            ) from None
+    """Open a cache folder: format, version, files present, sizes (and sha256 with
+    verify="full"), shapes and dtypes."""
+    manifest, arrays = read_array_folder(
+        directory,
+        kind=FORMAT,
+        version=FORMAT_VERSION,
+        verify=verify,
+        what="metric cache",
+        remedy="rebuild it with `python -m eval.metric_cache build --split SPLIT`",
+    )
     return MetricCache(directory=directory, manifest=manifest, arrays=arrays)
 
 
@@ -736,8 +690,7 @@ def open_metric_cache(
     another split (its manifest's bytes) or another ScoringConfig: it is refused, never
     served.
     """
-    if verify not in ("none", "size", "full"):
-        raise ValueError(f"verify must be 'none', 'size' or 'full', got {verify!r}")
+    check_verify(verify)
     directory = pathlib.Path(directory)
     cache = _read(directory, verify)
     key = cache_key(split_dir, config)

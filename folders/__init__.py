@@ -1,8 +1,13 @@
-"""Folders we write and read back: one writer at a time, and checksums verified once.
+"""Folders we write and read back: one format, one writer at a time, checksums verified once.
 
-The ground floor under every folder format of the project (memory banks, splits, training
-runs, reports): the manifest's name, how thoroughly a folder is checked on open
-(`VERIFY_LEVELS`, one vocabulary for all of them), the write lock and the sha256 cache.
+The ground floor under every folder format of the project (memory banks, splits, metric
+caches, vocabularies, training runs, reports): the manifest's name, how thoroughly a folder
+is checked on open (`VERIFY_LEVELS`, one vocabulary for all of them), the write lock, the
+sha256 cache, and the one writer and reader of a manifest folder: `write_array_folder`
+(arrays + `manifest.json` with every file's bytes, sha256, shape and dtype, replaced
+atomically), `write_manifest` (the same manifest for files written in place) and
+`read_array_folder` / `read_manifest` / `checked_files` (format, version and files checked,
+one-line errors).
 
 `writer_lock(folder)` lets one process write a folder (a bank, a split, a report, a
 training run); a second writer gets one clear error instead of interleaving its files with
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import glob
 import hashlib
 import json
 import os
@@ -24,7 +30,7 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -228,15 +234,35 @@ def plain_file_inside(folder: pathlib.Path, name: str) -> pathlib.Path:
     return path
 
 
+# --------------------------------------------------------------------- manifest folders
+#
+# A folder in our format: `manifest.json` (the format's name and version, the caller's
+# entries, and `files`: for each file its bytes and sha256, and for a `.npy` array its
+# shape and dtype) beside the files it lists. A key of `files` with a suffix is the file's
+# name ("token.npy", "network.net.xml": the split's and the metric cache's layout); a bare
+# key is an array stored as `<key>.npy` (the bank's and the vocabularies' layout).
+
+
+class NoManifestError(FileNotFoundError, ValueError):
+    """A folder without a manifest: not one of ours, or its writing did not finish."""
+
+
+def file_name(key: str) -> str:
+    """The file a manifest's `files` key names: the key itself when it has a suffix, else
+    `<key>.npy`."""
+    return key if pathlib.PurePath(key).suffix else f"{key}.npy"
+
+
 def checked_files(
     directory: pathlib.Path, manifest: dict, *, verify: str, what: str, remedy: str
 ) -> dict[str, pathlib.Path]:
-    """The path of every file in `manifest["files"]`: a plain file inside `directory` with
-    the recorded size (verify "size" or "full") and sha256 (verify "full"). ValueError
-    naming the file (`what` says whose, e.g. "split file") and ending with `remedy`."""
+    """The path of every file in `manifest["files"]` (key -> path, see `file_name`): a
+    plain file inside `directory` with the recorded size (verify "size" or "full") and
+    sha256 (verify "full"). ValueError naming the file (`what` says whose, e.g. "split
+    file") and ending with `remedy`."""
     paths = {}
-    for file, entry in manifest["files"].items():
-        path = plain_file_inside(directory, file)
+    for key, entry in manifest.get("files", {}).items():
+        path = plain_file_inside(directory, file_name(key))
         if not path.is_file():
             raise ValueError(f"{what} {path} is missing; {remedy}")
         if verify != "none" and path.stat().st_size != entry["bytes"]:
@@ -249,11 +275,120 @@ def checked_files(
                 f"{what} {path} does not match its sha256 in the manifest (changed after "
                 f"it was written); {remedy}"
             )
-        paths[file] = path
+        paths[key] = path
     return paths
 
 
-# --------------------------------------------------------------------- array folders
+def read_manifest(
+    folder: str | os.PathLike[str],
+    *,
+    kind: str,
+    version: int | None = None,
+    what: str | None = None,
+    remedy: str = "delete the folder to rebuild it",
+) -> dict:
+    """The manifest of `folder`, checked to say `"format": kind` (and `"format_version":
+    version` unless None). NoManifestError (a FileNotFoundError and a ValueError) for a
+    folder without one; ValueError for one that is not JSON, of another format or of
+    another version. Each error is one line naming the file, `what` the folder is (default
+    `kind`, e.g. "memory bank") and ending with `remedy`."""
+    folder = pathlib.Path(folder)
+    what = what or kind
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise NoManifestError(
+            f"no {what} at {folder}: it has no {MANIFEST} (not a {what}, or its writing did "
+            f"not finish); {remedy}"
+        )
+    try:
+        manifest = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not valid JSON ({error}); {remedy}") from None
+    found = manifest.get("format") if isinstance(manifest, dict) else None
+    if found != kind:
+        raise ValueError(f"{path} is not a {what} manifest (format {found!r}); {remedy}")
+    if version is not None and manifest.get("format_version") != version:
+        raise ValueError(
+            f"{path}: unknown format version {manifest.get('format_version')!r}; this code "
+            f"reads {what} version {version}; {remedy}"
+        )
+    return manifest
+
+
+def read_array_folder(
+    folder: str | os.PathLike[str],
+    *,
+    kind: str,
+    version: int | None = None,
+    verify: str = "full",
+    what: str | None = None,
+    remedy: str = "delete the folder to rebuild it",
+    required: tuple[str, ...] = (),
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """(manifest, name -> read-only memory-mapped array) of a folder in our format (see
+    `read_manifest` for `kind`, `version`, `what` and `remedy`): every file checked as
+    `verify` says (`checked_files`), every `.npy` file opened with the shape and dtype its
+    manifest records (name: the file's name without `.npy`; other files are only checked),
+    and `required` arrays present. ValueError in one line naming the file otherwise."""
+    check_verify(verify)
+    folder = pathlib.Path(folder)
+    what = what or kind
+    manifest = read_manifest(folder, kind=kind, version=version, what=what, remedy=remedy)
+    files = checked_files(folder, manifest, verify=verify, what=f"{what} file", remedy=remedy)
+    arrays = {}
+    for key, path in files.items():
+        if path.suffix != ".npy":
+            continue
+        try:
+            array = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError) as error:
+            raise ValueError(f"{what} file {path} cannot be read ({error}); {remedy}") from None
+        entry = manifest["files"][key]
+        if list(array.shape) != list(entry["shape"]) or str(array.dtype) != entry["dtype"]:
+            raise ValueError(
+                f"{what} file {path} holds {array.dtype} {array.shape}, the manifest says "
+                f"{entry['dtype']} {tuple(entry['shape'])}; {remedy}"
+            )
+        arrays[path.name[: -len(".npy")]] = array
+    missing = [name for name in required if name not in arrays]
+    if missing:
+        raise ValueError(f"{folder / MANIFEST} lists no file for {missing}; {remedy}")
+    return manifest, arrays
+
+
+def file_entries(folder: pathlib.Path, keys: Iterable[str]) -> dict[str, dict]:
+    """The manifest's `files` entries of files `keys` (see `file_name`) already written in
+    `folder`: bytes and sha256, and the shape and dtype of a `.npy` array."""
+    files = {}
+    for key in keys:
+        path = folder / file_name(key)
+        entry: dict = {"bytes": path.stat().st_size, "sha256": sha256_file(path)}
+        if path.suffix == ".npy":
+            array = np.load(path, mmap_mode="r", allow_pickle=False)
+            entry.update(shape=list(array.shape), dtype=str(array.dtype))
+            del array
+        files[key] = entry
+    return files
+
+
+def write_manifest(folder: str | os.PathLike[str], manifest: dict, keys: Iterable[str]) -> dict:
+    """Describe files `keys` of `folder` (`file_entries`), remember their sha256 and write
+    `manifest.json` (`manifest`'s entries and `files`) last, atomically (a temporary file
+    renamed), so a folder with a manifest is complete. For a folder written in place (a
+    split); `write_array_folder` writes a whole folder beside its target. Returns the
+    manifest written."""
+    folder = pathlib.Path(folder)
+    written = {**manifest, "files": file_entries(folder, keys)}
+    _dump_manifest(folder, written)
+    for key, entry in written["files"].items():
+        remember_sha256(folder / file_name(key), entry["sha256"])
+    return written
+
+
+def _dump_manifest(folder: pathlib.Path, manifest: dict) -> None:
+    temporary = folder / f"{MANIFEST}.tmp"
+    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    os.replace(temporary, folder / MANIFEST)
 
 
 def replace_directory(staging: pathlib.Path, target: pathlib.Path) -> None:
@@ -268,76 +403,29 @@ def replace_directory(staging: pathlib.Path, target: pathlib.Path) -> None:
 
 
 def write_array_folder(
-    target: str | os.PathLike[str], arrays: dict[str, np.ndarray], manifest: dict
+    target: str | os.PathLike[str], arrays: Mapping[str, np.ndarray], manifest: dict
 ) -> dict:
-    """Write `arrays` as `<name>.npy` (no pickle) plus `manifest.json` (the given entries and
-    `files`: shape, dtype, bytes and sha256 of each) into `target`, atomically: the files go
-    to a staging folder beside it that replaces `target` when complete, under the folder's
-    `writer_lock`. Returns the manifest written."""
+    """Write `arrays` (manifest key -> array, stored as `file_name(key)` in the memory order
+    it has, as `np.save` writes it; no pickle) and `manifest.json` (`manifest`'s entries
+    and `files`, see `file_entries`) into `target`, atomically: the files go to a staging
+    folder beside it that replaces `target` when complete, under the folder's
+    `writer_lock` (a staging folder a killed writer left is removed). Returns the manifest
+    written."""
     target = pathlib.Path(target)
     with writer_lock(target):
+        for stale in target.parent.glob(f".{glob.escape(target.name)}.tmp-*"):
+            shutil.rmtree(stale, ignore_errors=True)
         staging = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
         staging.mkdir(parents=True)
         try:
-            files = {}
-            for name, array in arrays.items():
-                path = staging / f"{name}.npy"
-                np.save(path, np.ascontiguousarray(array), allow_pickle=False)
-                stored = np.asarray(array)
-                files[name] = {
-                    "shape": list(stored.shape),
-                    "dtype": str(stored.dtype),
-                    "bytes": path.stat().st_size,
-                    "sha256": sha256_file(path),
-                }
-            written = {**manifest, "files": files}
-            (staging / "manifest.json").write_text(
-                json.dumps(written, indent=2, sort_keys=True) + "\n"
-            )
+            for key, array in arrays.items():
+                np.save(staging / file_name(key), np.asarray(array), allow_pickle=False)
+            written = {**manifest, "files": file_entries(staging, arrays)}
+            _dump_manifest(staging, written)
             replace_directory(staging, target)
         finally:
             if staging.exists():
                 shutil.rmtree(staging)
-        for name, entry in files.items():  # the first read need not hash them again
-            remember_sha256(target / f"{name}.npy", entry["sha256"])
+        for key, entry in written["files"].items():  # the first read need not hash them again
+            remember_sha256(target / file_name(key), entry["sha256"])
     return written
-
-
-def read_array_folder(
-    folder: str | os.PathLike[str], *, kind: str, verify: bool = True
-) -> tuple[dict, dict[str, np.ndarray]]:
-    """(manifest, name -> memory-mapped array) of a folder `write_array_folder` wrote whose
-    manifest says `"format": kind`. ValueError naming the folder or the file that is
-    missing, of another format, of the wrong shape or size, or (verify) fails its sha256."""
-    folder = pathlib.Path(folder)
-    path = folder / "manifest.json"
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise ValueError(f"{folder} holds no readable manifest.json ({error})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != kind:
-        raise ValueError(
-            f"{path} is not a {kind} manifest (format "
-            f"{manifest.get('format') if isinstance(manifest, dict) else None!r})"
-        )
-    arrays = {}
-    for name, entry in manifest.get("files", {}).items():
-        file = plain_file_inside(folder, f"{name}.npy")
-        if not file.is_file() or file.stat().st_size != entry["bytes"]:
-            raise ValueError(
-                f"{file} is missing or not the {entry['bytes']} bytes its "
-                "manifest says; delete the folder to rebuild it"
-            )
-        if verify and not verify_sha256(file, entry["sha256"]):
-            raise ValueError(
-                f"{file} fails its sha256 checksum (changed after it was "
-                "written); delete the folder to rebuild it"
-            )
-        array = np.load(file, mmap_mode="r", allow_pickle=False)
-        if list(array.shape) != list(entry["shape"]) or str(array.dtype) != entry["dtype"]:
-            raise ValueError(
-                f"{file} holds {array.dtype} {array.shape}, its manifest says "
-                f"{entry['dtype']} {tuple(entry['shape'])}"
-            )
-        arrays[name] = array
-    return manifest, arrays

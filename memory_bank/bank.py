@@ -15,23 +15,13 @@ import json
 import os
 import pathlib
 import shutil
-import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from folders import (
-    MANIFEST,
-    check_verify,
-    plain_file_inside,
-    remember_sha256,
-    replace_directory,
-    sha256_file,
-    verify_sha256,
-    writer_lock,
-)
+from folders import MANIFEST, read_array_folder, write_array_folder, writer_lock
 from memory_bank.numbers import check_number
 from roads.lane_graph import LaneGraph
 
@@ -266,22 +256,7 @@ class MemoryBank:
         """
         target = pathlib.Path(directory)
         check_replaceable(target, overwrite)
-        with writer_lock(target):
-            staging = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
-            staging.mkdir(parents=True)
-            try:
-                arrays = self._arrays()
-                for name, array in arrays.items():
-                    np.save(
-                        staging / f"{name}.npy", np.ascontiguousarray(array), allow_pickle=False
-                    )
-                files = _write_manifest(staging, dict(self.manifest), arrays.keys())
-                replace_directory(staging, target)
-            finally:
-                if staging.exists():
-                    shutil.rmtree(staging)
-            for name, entry in files.items():  # the first load need not hash them again
-                remember_sha256(target / f"{name}.npy", entry["sha256"])
+        write_array_folder(target, self._arrays(), dict(self.manifest))
         return target
 
     @classmethod
@@ -293,35 +268,22 @@ class MemoryBank:
             the verdict is cached by file size, mtime, ctime and inode, so reopening an
             unchanged bank costs a few ``stat`` calls);
             ``"size"`` checks headers, shapes, dtypes and file sizes only (catches
-            truncation, not same-size tampering); ``"none"`` trusts the files.
+            truncation, not same-size tampering); ``"none"`` trusts the files' sizes
+            (headers, shapes and dtypes are still checked).
         Raises:
-          FileNotFoundError, or ValueError naming the file that is missing, truncated, of the
-          wrong shape, tampered (checksum), or of an unknown format version.
+          FileNotFoundError (``folders.NoManifestError``) for a folder without a manifest,
+          or ValueError naming the file that is missing, truncated, of the wrong shape,
+          tampered (checksum), or of an unknown format version.
         """
-        check_verify(verify)
-        folder = pathlib.Path(directory)
-        manifest_path = folder / MANIFEST
-        if not manifest_path.is_file():
-            raise FileNotFoundError(f"no memory bank at {folder} (missing {manifest_path.name})")
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ValueError(f"{manifest_path} is not valid JSON: {error}") from error
-        if manifest.get("format") != FORMAT_NAME:
-            raise ValueError(
-                f"{manifest_path} is not a memory bank manifest (format {manifest.get('format')!r})"
-            )
-        if manifest.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{manifest_path}: unknown format version {manifest.get('format_version')!r}; "
-                f"this library reads version {FORMAT_VERSION}; rebuild or convert the bank"
-            )
-        arrays = {}
-        for name, entry in manifest["files"].items():
-            arrays[name] = _open_array(plain_file_inside(folder, f"{name}.npy"), entry, verify)
-        missing = [k for k in _NODE_ARRAYS if k not in arrays]
-        if missing:
-            raise ValueError(f"{manifest_path} lists no file for {missing}")
+        manifest, arrays = read_array_folder(
+            directory,
+            kind=FORMAT_NAME,
+            version=FORMAT_VERSION,
+            verify=verify,
+            what="memory bank",
+            remedy="rebuild the bank",
+            required=_NODE_ARRAYS,
+        )
         return cls(
             embedding_scale=arrays.get("embedding_scale"),
             manifest=manifest,
@@ -332,7 +294,7 @@ class MemoryBank:
         arrays = {k: getattr(self, k) for k in _NODE_ARRAYS}
         if self.embedding_scale is not None:
             arrays["embedding_scale"] = self.embedding_scale
-        return arrays
+        return {k: np.ascontiguousarray(v) for k, v in arrays.items()}  # stored in C order
 
     def with_dtype(self, dtype: str) -> MemoryBank:
         """The same bank with embeddings stored as ``dtype`` (float32, float16, int8)."""
@@ -504,50 +466,6 @@ def _run_here(
 
 
 # ------------------------------------------------------------------------------ file helpers
-
-
-def _write_manifest(folder: pathlib.Path, manifest: dict[str, Any], names) -> dict[str, Any]:
-    files = {}
-    for name in names:
-        path = folder / f"{name}.npy"
-        array = np.load(path, mmap_mode="r", allow_pickle=False)
-        files[name] = {
-            "shape": list(array.shape),
-            "dtype": str(array.dtype),
-            "bytes": path.stat().st_size,
-            "sha256": sha256_file(path),
-        }
-        del array
-    manifest["files"] = files
-    (folder / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    return files
-
-
-def _open_array(path: pathlib.Path, entry: Mapping[str, Any], verify: str) -> np.ndarray:
-    if not path.is_file():
-        raise ValueError(f"memory bank file missing: {path}")
-    if verify != "none":
-        size = path.stat().st_size
-        if size != entry["bytes"]:
-            raise ValueError(
-                f"memory bank file {path} has {size} bytes, the manifest says "
-                f"{entry['bytes']} (truncated or replaced); rebuild the bank"
-            )
-    try:
-        array = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError) as error:
-        raise ValueError(f"memory bank file {path} is unreadable: {error}") from error
-    if list(array.shape) != list(entry["shape"]) or str(array.dtype) != entry["dtype"]:
-        raise ValueError(
-            f"memory bank file {path} holds {array.dtype} {array.shape}, the "
-            f"manifest says {entry['dtype']} {tuple(entry['shape'])}"
-        )
-    if verify == "full" and not verify_sha256(path, entry["sha256"]):
-        raise ValueError(
-            f"memory bank file {path} fails its sha256 checksum (changed after "
-            "it was written); rebuild the bank"
-        )
-    return array
 
 
 def is_bank_folder(path: pathlib.Path) -> bool:

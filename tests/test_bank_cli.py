@@ -218,7 +218,7 @@ def test_tampered_bank_is_detected_and_a_second_writer_refused(tmp_path, network
     embeddings[:] = 0.0  # overwritten in place: same size
     embeddings.flush()
     del embeddings
-    with pytest.raises(ValueError, match="embeddings.npy fails its sha256"):
+    with pytest.raises(ValueError, match="embeddings.npy does not match its sha256"):
         MemoryBank.load(out)
     assert MemoryBank.load(out, verify="size").num_nodes > 0  # --no-verify: sizes only
     # Every file a manifest names is a plain file inside the bank.

@@ -136,7 +136,7 @@ def test_vocabulary_headings_and_errors(tmp_path):
     raw = bytearray(poses.read_bytes())
     raw[-1] ^= 1
     poses.write_bytes(bytes(raw))
-    with pytest.raises(ValueError, match="fails its sha256"):
+    with pytest.raises(ValueError, match="poses.npy does not match its sha256"):
         vocab_lib.load_vocabulary(folder)
 
 

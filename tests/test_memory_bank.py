@@ -170,7 +170,7 @@ def test_integrity_errors(tmp_path, bank):
     data = bytearray(path.read_bytes())
     data[-3] ^= 0xFF
     path.write_bytes(bytes(data))
-    with pytest.raises(ValueError, match="embeddings.npy fails its sha256"):
+    with pytest.raises(ValueError, match="embeddings.npy does not match its sha256"):
         MemoryBank.load(folder)
     MemoryBank.load(folder, verify="size")  # sizes and headers are still right
     # Truncation: caught by the size check even without hashing.

@@ -832,7 +832,7 @@ def test_tampered_data_and_bad_settings_stop_training_early(run, data, tmp_path,
     embeddings[:] = 0.0
     embeddings.flush()
     del embeddings
-    with pytest.raises(ValueError, match="embeddings.npy fails its sha256"):
+    with pytest.raises(ValueError, match="embeddings.npy does not match its sha256"):
         make_retriever(load_file(tiny).data, open_split(data["split"]), bank)
     # Bad settings: one line each, and no config.json that would block the fixed command.
     for setting, words in (

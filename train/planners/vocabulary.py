@@ -150,7 +150,12 @@ def save_vocabulary(
 
 def load_vocabulary(folder: str | os.PathLike, *, verify: bool = True) -> tuple[np.ndarray, dict]:
     """(vocabulary float32 [V, P, 3], manifest) of a folder `save_vocabulary` wrote."""
-    manifest, arrays = read_array_folder(folder, kind=FORMAT, verify=verify)
-    if manifest.get("format_version") != FORMAT_VERSION or "poses" not in arrays:
-        raise ValueError(f"{folder}: not a version-{FORMAT_VERSION} trajectory vocabulary")
+    manifest, arrays = read_array_folder(
+        folder,
+        kind=FORMAT,
+        version=FORMAT_VERSION,
+        verify="full" if verify else "size",
+        what="trajectory vocabulary",
+        required=("poses",),
+    )
     return np.asarray(arrays["poses"], np.float32), manifest

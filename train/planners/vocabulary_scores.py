@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from folders import read_array_folder, write_array_folder, writer_lock
+from folders import MANIFEST, manifest_sha256, read_array_folder, write_array_folder, writer_lock
 from train.planners.vocabulary import vocabulary_digest
 
 FORMAT = "prioreye-vocabulary-targets"
@@ -101,7 +101,6 @@ def cache_key(split_dir: str | os.PathLike, vocabulary: np.ndarray) -> str:
     """What the targets depend on: the split's manifest (every file's sha256), the
     vocabulary's values, the scorer's constants and this format's version."""
     from eval.scoring import ScoringConfig
-    from folders import manifest_sha256
 
     digest = hashlib.sha256(str(manifest_sha256(split_dir)).encode())
     digest.update(vocabulary_digest(vocabulary).encode())
@@ -127,10 +126,18 @@ def load_or_compute(
     chunk (`partial_folder`)."""
     vocabulary = np.asarray(vocabulary, np.float32)
     folder = pathlib.Path(cache_root) / f"vocabulary_targets_{cache_key(split_dir, vocabulary)}"
-    if not (folder / "manifest.json").is_file():
+    if not (folder / MANIFEST).is_file():
         with writer_lock(folder):
             _compute_into(folder, split, vocabulary, progress, split_dir, chunk_tokens)
-    manifest, arrays = read_array_folder(folder, kind=FORMAT, verify=verify)
+    manifest, arrays = read_array_folder(
+        folder,
+        kind=FORMAT,
+        version=FORMAT_VERSION,
+        verify="full" if verify else "size",
+        what="vocabulary target cache",
+        remedy="delete the folder to recompute it",
+        required=("scores", "valid"),
+    )
     tokens = len(split.arrays["ego_pose"])
     expected = (tokens, len(vocabulary), len(METRICS))
     if tuple(arrays["scores"].shape) != expected:
@@ -160,8 +167,6 @@ def _compute_into(
 ) -> None:
     """Score every token in chunks (`partial_folder`, so a killed computation resumes),
     then write the folder."""
-    from folders import manifest_sha256
-
     tokens = len(split.arrays["ego_pose"])
     partial = partial_folder(folder, chunk_tokens)
     partial.mkdir(parents=True, exist_ok=True)
