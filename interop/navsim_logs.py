@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import os
 import pathlib
 import pickle
@@ -43,6 +42,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from folders import write_manifest
 from interop.navsim_scenes import load_synthetic_scenes, read_two_stage_mapping, synthetic_frames
 from interop.nuplan_map import (
     MAP_VERSION,
@@ -53,7 +53,6 @@ from interop.nuplan_map import (
     read_roadmap,
     write_gpkg,
 )
-from memory_bank.bank import sha256_file
 from roads.geometry import from_frame, to_frame, wrap_angle
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES, HISTORY_FRAMES
 from roads.roadmap import RoadMap
@@ -903,7 +902,6 @@ def _write_split(
             f"scenes of different lengths {sorted(shapes)}; import logs whose "
             "scenes have the same number of frames"
         )
-    files = {}
     for key, dtype in TOKEN_ARRAYS.items():
         np.save(out / f"{key}.npy", np.stack(arrays[key]).astype(dtype), allow_pickle=False)
     for key, stem in (("route_lanes", "route_lane"), ("route_roadblocks", "route_roadblock")):
@@ -913,18 +911,6 @@ def _write_split(
             out / f"{key}.npy", np.concatenate(ragged[key]).astype(np.int64), allow_pickle=False
         )
     shutil.copyfile(map_path, out / MAP_FILE)
-    for file in sorted(out.glob("*.npy")):
-        array = np.load(file, mmap_mode="r", allow_pickle=False)
-        files[file.name] = {
-            "sha256": sha256_file(file),
-            "shape": list(array.shape),
-            "dtype": str(array.dtype),
-            "bytes": file.stat().st_size,
-        }
-    files[MAP_FILE] = {
-        "sha256": sha256_file(out / MAP_FILE),
-        "bytes": (out / MAP_FILE).stat().st_size,
-    }
     stage = np.array([t.stage for t, _, _ in rows])
     is_prev = np.array([t.is_prev for t, _, _ in rows])
     command = np.array([t.command for t, _, _ in rows])
@@ -964,11 +950,8 @@ def _write_split(
         "config": source_config or None,
         # The NAVSIM token of each of our tokens (score tables name rows by them).
         "navsim_tokens": list(navsim_tokens),
-        "files": files,
     }
-    temporary = out / (MANIFEST + ".tmp")
-    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(temporary, out / MANIFEST)
+    write_manifest(out, manifest, [*sorted(p.name for p in out.glob("*.npy")), MAP_FILE])
     return open_split(out)
 
 

@@ -9,7 +9,6 @@ split opens with `scenes.open_split` like a generated one.
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import shutil
@@ -17,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from folders import sha256_file
+from folders import write_manifest
 from scenes.dataset import _RAGGED, _TOKEN_ARRAYS, MANIFEST, NETWORK_FILE, Split, command_counts
 
 _STEMS = {"route_lanes": "route_lane", "route_roadblocks": "route_roadblock"}
@@ -80,14 +79,6 @@ def write_subset(
         )
         np.save(out / f"{name}.npy", np.concatenate(pieces).astype(np.int64), allow_pickle=False)
     shutil.copyfile(split.directory / NETWORK_FILE, out / NETWORK_FILE)
-    files = {}
-    for name in split.manifest["files"]:
-        file = out / name
-        entry = {"sha256": sha256_file(file), "bytes": file.stat().st_size}
-        if name.endswith(".npy"):
-            array = np.load(file, mmap_mode="r", allow_pickle=False)
-            entry.update(shape=list(array.shape), dtype=str(array.dtype))
-        files[name] = entry
     stage = np.load(out / "stage.npy", allow_pickle=False)
     is_prev = np.load(out / "is_prev.npy", allow_pickle=False)
     command = np.load(out / "command.npy", allow_pickle=False)
@@ -112,12 +103,9 @@ def write_subset(
             "tokens": int(len(split)),
         },
         "source_index": keep.tolist(),
-        "files": files,
         **(note or {}),
     }
-    temporary = out / (MANIFEST + ".tmp")
-    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(temporary, out / MANIFEST)
+    write_manifest(out, manifest, source["files"])
     return out
 
 
