@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from eval import conditions, curves, report, report_files
+from eval import conditions, curves, plots, report, report_files, runner
 from eval.cache import REFERENCE, EvaluationCache
 from eval.demo_config import (
     BASELINE,
@@ -44,11 +44,16 @@ from eval.demo_config import (
     DemoConfig,
     get_config,
 )
+from eval.filters import filter_split
+from eval.metric_cache import build_metric_cache
 from eval.report import HUMAN_LOG, PDM_CLOSED, Evaluation
 from folders import MANIFEST
 from memory_bank.bank import is_bank_folder
-from scenes.dataset import split_key
+from roads.networks import resolve_network
+from scenes.dataset import SplitConfig, generate_split, open_split, split_key
+from scenes.street_view import build_bank as build_street_view_bank
 from train import workdir as train_workdir
+from train.config import load_file, override
 from train.configs import config_path
 
 SENSOR = tuple(conditions.Condition(sensor=k) for k in conditions.SENSOR_CORRUPTIONS)
@@ -66,8 +71,6 @@ def build_bank(config: DemoConfig, data_dir: pathlib.Path, *, quiet: bool) -> pa
     if is_bank_folder(bank):
         say(f"bank: cached in {bank}")
         return bank
-    from scenes.street_view import build_bank as build_street_view_bank
-
     build_street_view_bank(config.network, bank, progress=not quiet)
     return bank
 
@@ -83,9 +86,6 @@ def build_splits(
     same settings and resumes a partial one), then its scene filter: the generated tokens
     go to `splits/generated/<name>`, the filtered split the experiment uses to
     `splits/<name>` (cached by the source's manifest and the filter)."""
-    from eval.filters import filter_split
-    from scenes.dataset import SplitConfig, generate_split, open_split
-
     out = {}
     for plan in config.splits:
         target = data_dir / "splits" / plan.name
@@ -118,8 +118,6 @@ def build_splits(
         if plan.name in SCORED_SPLITS:
             # PDM-Closed and the human log once per token, read by every training run's
             # val EPDMS and by the evaluation (`eval.metric_cache`; kept while current).
-            from eval.metric_cache import build_metric_cache
-
             cache = build_metric_cache(target, progress=not quiet)
             say(f"split {plan.name}: metric cache in {cache}")
     return out
@@ -141,7 +139,8 @@ def train_models(
     """Stage 3: train every model and seed (a finished run is skipped, a partial one
     resumes from its latest checkpoint). The scoring planners share one cache of their
     vocabulary's EPDMS targets, `runs_dir/vocabulary_targets`."""
-    from train.config import load_file, override
+    # JAX and the planners: train.trainer adds ~14 s to this module's import (python -X
+    # importtime, load ~6), which the cached stages, `--help` and the report do not need.
     from train.trainer import train_and_evaluate
 
     out = {}
@@ -211,8 +210,7 @@ def evaluate_models(
     and human-log rows on test and navhard. Each record (and, for nominal runs, the plans
     and per-token scores) is cached under `cache` with the keys of its split and model; a
     rerun only computes what is missing or was made from another split or checkpoint."""
-    from eval import runner
-    from train.predict import load_planner
+    from train.predict import load_planner  # JAX: ~11 s of import (as train.trainer above)
 
     split_keys = {name: split_key(path) for name, path in splits.items()}
     model_keys = {run: train_workdir.run_key(path) for run, path in workdirs.items()}
@@ -355,9 +353,6 @@ def scene_figures(
 ) -> list[pathlib.Path]:
     """BEV figures of the best and worst navhard stage-1 scenes of LTF + PriorEye (first
     seed), with the baseline's, PriorEye's and the human plans."""
-    from eval import plots
-    from scenes.dataset import open_split
-
     seed, name = config.seeds[0], "navhard"
     store = EvaluationCache(cache)
     ours = store.plans_and_scores(PRIOREYE.label, seed, name)
@@ -411,8 +406,6 @@ def main(argv: list[str] | None = None) -> int:
     config = get_config(args.size)
     suffix = ""
     if args.network is not None:
-        from roads.networks import resolve_network
-
         try:
             name = resolve_network(args.network)[1]
         except ValueError as error:

@@ -11,6 +11,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from interop.navsim_logs import export_navsim, import_navsim, navsim_tokens
+from interop.nuplan_map import NUPLAN_LOCATIONS, read_lane_graph, read_roadmap, write_gpkg
+from memory_bank.cli import report_unknown_lanes
+from memory_bank.importers import import_pickle_bank
+from roads.networks import resolve_network
+from roads.roadmap import RoadMap
+
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -197,10 +204,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _export_gpkg(args: argparse.Namespace) -> int:
-    from interop.nuplan_map import NUPLAN_LOCATIONS, write_gpkg
-    from roads.networks import resolve_network
-    from roads.roadmap import RoadMap
-
     roadmap = RoadMap.from_sumo(resolve_network(args.network)[0])
     path = write_gpkg(
         roadmap,
@@ -217,8 +220,6 @@ def _export_gpkg(args: argparse.Namespace) -> int:
 
 
 def _import_gpkg(args: argparse.Namespace) -> int:
-    from interop.nuplan_map import read_roadmap
-
     roadmap = read_roadmap(args.map_root, args.map_name, ids=args.ids)
     graph = roadmap.graph
     summary = {
@@ -245,10 +246,6 @@ def _import_gpkg(args: argparse.Namespace) -> int:
 
 
 def _import_bank(args: argparse.Namespace) -> int:
-    from interop.nuplan_map import read_lane_graph
-    from memory_bank.cli import report_unknown_lanes
-    from memory_bank.importers import import_pickle_bank
-
     if not args.trusted:  # before reading the map: say it first, do nothing expensive
         raise ValueError(
             f"refusing to unpickle {args.pickle}: pickle files can run arbitrary "
@@ -275,8 +272,6 @@ def _import_bank(args: argparse.Namespace) -> int:
 
 
 def _export_navsim(args: argparse.Namespace) -> int:
-    from interop.navsim_logs import export_navsim
-
     info = export_navsim(
         args.split,
         args.out,
@@ -294,8 +289,6 @@ def _export_navsim(args: argparse.Namespace) -> int:
 
 
 def _import_navsim(args: argparse.Namespace) -> int:
-    from interop.navsim_logs import import_navsim
-
     split = import_navsim(
         args.logs,
         args.map_root,
@@ -317,6 +310,10 @@ def _import_navsim(args: argparse.Namespace) -> int:
 
 
 def _navsim_scores(args: argparse.Namespace) -> int:
+    # The scorer and JAX, for this command only: eval.scoring (scipy), eval.runner and
+    # interop.navsim_scores add ~5 s and train.predict (JAX) ~4-11 s to the import of
+    # `python -m interop` (python -X importtime, load ~7); the map and log commands do not
+    # need them.
     from eval.report import HUMAN_LOG, PDM_CLOSED
     from eval.runner import (
         ScoredSplit,
@@ -326,13 +323,7 @@ def _navsim_scores(args: argparse.Namespace) -> int:
         two_stage_groups,
     )
     from eval.scoring import two_stage
-    from interop.navsim_logs import navsim_tokens
-    from interop.navsim_scores import (
-        one_stage_table,
-        summary_text,
-        two_stage_table,
-        write_table,
-    )
+    from interop.navsim_scores import one_stage_table, summary_text, two_stage_table, write_table
     from train.predict import load_planner
 
     if args.batch_size < 1:

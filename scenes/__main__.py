@@ -8,10 +8,13 @@ import pathlib
 import sys
 
 from cluster import add_worker_flags, options_from
+from memory_bank.bank import Imperfections
 from memory_bank.numbers import number_arg
 from roads.networks import resolve_network
 from scenes.dataset import EGO_SAMPLING, SplitConfig, generate_split, open_split
 from scenes.observation import ObservationConfig
+from scenes.statistics import split_statistics
+from scenes.street_view import build_bank
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -44,9 +47,6 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _build_bank(args: argparse.Namespace) -> int:
-    from memory_bank.bank import Imperfections
-    from scenes.street_view import build_bank
-
     name = resolve_network(args.network)[1]
     build_bank(
         args.network,
@@ -73,8 +73,6 @@ def _build_bank(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from scenes.statistics import split_statistics
-
     split = open_split(args.directory, verify="full" if args.verify else "size")
     manifest = dict(split.manifest)
     for bulky in ("files", "source_index"):

@@ -20,7 +20,10 @@ import os
 import numpy as np
 
 from cluster import IN_PROCESS, WorkerOptions, map_tasks
+from memory_bank.bank import Imperfections, MemoryBank, encode_views
 from memory_bank.numbers import check_number
+from roads import LaneGraph
+from roads.networks import resolve_network
 from roads.roadmap import RoadMap
 from scenes.observation import colourise
 from scenes.world import world_raster
@@ -168,7 +171,7 @@ def build_bank(
     dim: int | None = None,
     dtype: str = "float32",
     batch_size: int = 256,
-    imperfections: object = None,
+    imperfections: Imperfections | None = None,
     seed: int = 0,
     overwrite: bool = False,
     progress: bool = True,
@@ -183,10 +186,7 @@ def build_bank(
     (`cluster.WorkerOptions`; each worker builds the renderer and encoder once); the bank's
     bytes do not depend on the worker count. Returns the opened `memory_bank.MemoryBank`.
     """
-    from memory_bank.bank import Imperfections, MemoryBank
-    from roads import LaneGraph
-    from roads.networks import resolve_network
-    from scenes.encoder import make_encoder
+    from scenes.encoder import make_encoder  # JAX: see _views_of
 
     path, name = resolve_network(network)
     graph = LaneGraph.from_sumo(path)
@@ -229,6 +229,8 @@ class _ViewSpec:
 @functools.lru_cache(maxsize=2)
 def _views_of(spec: _ViewSpec):
     """(render, encode) of a spec, built once per worker process."""
+    # The encoder is JAX, ~4-10 s of import (python -X importtime, load ~7) that rendering
+    # (scenes.render, the camera, eval.demo's import of this module) does not need.
     from scenes.encoder import make_encoder
 
     render = make_renderer(
@@ -240,8 +242,6 @@ def _views_of(spec: _ViewSpec):
 
 def encode_tile(task: tuple[_ViewSpec, np.ndarray]) -> np.ndarray:
     """Worker task: float32 [n, Dm] embeddings of the street views at `poses` [n, 3]."""
-    from memory_bank.bank import encode_views
-
     spec, poses = task
     render, encode = _views_of(spec)
     return encode_views(encode, render, poses)

@@ -18,8 +18,12 @@ from typing import Any
 import flax.struct
 import numpy as np
 
+from memory_bank import CORRUPTIONS, MemoryBank, Retriever, corrupt_priors
+from scenes import corruptions
 from train.config import DataConfig
 from train.distributed import local_rows
+from train.oracle import route_points as oracle_route
+from train.sensors import bev_labels, camera_images
 
 # NAVSIM ego status layout (SCENES.md): vx, vy, ax, ay, command one-hot (4).
 EGO_STATUS_DIM = 8
@@ -73,8 +77,6 @@ def make_retriever(
     """The retriever a config asks for (`data.retrieval`, `data.num_priors`), on the lane
     graph of `split`'s network and the memory bank in `bank_dir` (its sha256 checked, the
     verdict cached; `verify=False`: sizes and headers only)."""
-    from memory_bank import MemoryBank, Retriever
-
     if data.retrieval not in RETRIEVAL_STRATEGIES:
         raise ValueError(
             f"unknown retrieval strategy {data.retrieval!r}; use one of {RETRIEVAL_STRATEGIES}"
@@ -138,8 +140,6 @@ def build_batch(
         return np.asarray(arrays[name][indices[order]])[inverse]
 
     if observation == "front_camera":
-        from train.sensors import camera_images
-
         image = camera_images(split, indices)
     elif observation in ("camera", "none"):
         image = read("observation")
@@ -149,8 +149,6 @@ def build_batch(
             "'front_camera' or 'none'"
         )
     if sensor_corruption is not None:
-        from scenes import corruptions
-
         if sensor_corruption not in corruptions.KINDS:
             raise ValueError(
                 f"unknown sensor corruption {sensor_corruption!r}; use one of {corruptions.KINDS}"
@@ -162,8 +160,6 @@ def build_batch(
         commands = read("command").astype(np.int64)
         retrieved = retriever.retrieve_batch(poses, commands)
         if prior_corruption is not None:
-            from memory_bank import CORRUPTIONS, corrupt_priors
-
             if prior_corruption not in CORRUPTIONS:
                 raise ValueError(
                     f"unknown prior corruption {prior_corruption!r}; use one of {CORRUPTIONS}"
@@ -182,13 +178,9 @@ def build_batch(
         )
     route = None
     if route_points:
-        from train.oracle import route_points as oracle_route
-
         route = oracle_route(split, indices, route_points)
     bev_target = None
     if bev is not None:
-        from train.sensors import bev_labels
-
         bev_target = bev_labels(split, indices, bev)
     targets = {}
     if vocabulary_targets is not None:
