@@ -43,7 +43,12 @@ import numpy as np
 from tqdm import tqdm
 
 from folders import write_manifest
-from interop.navsim_scenes import load_synthetic_scenes, read_two_stage_mapping, synthetic_frames
+from interop.navsim_scenes import (
+    load_synthetic_scenes,
+    read_two_stage_mapping,
+    synthetic_frames,
+    trusted_pickle_files,
+)
 from interop.nuplan_map import (
     MAP_VERSION,
     NUPLAN_LOCATIONS,
@@ -53,7 +58,7 @@ from interop.nuplan_map import (
     read_roadmap,
     write_gpkg,
 )
-from roads.geometry import from_frame, to_frame, wrap_angle
+from roads.geometry import from_frame, quaternion_yaw, to_frame, wrap_angle, yaw_quaternion
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES, HISTORY_FRAMES
 from roads.roadmap import RoadMap
 from scenes.dataset import _TOKEN_ARRAYS as TOKEN_ARRAYS  # the split's dtypes, one definition
@@ -99,17 +104,6 @@ def navsim_tokens(split: Split) -> list[str]:
 def frame_token(*parts: object) -> str:
     """A NAVSIM-style token (16 hex digits) derived from ``parts``: same parts, same token."""
     return hashlib.sha256(":".join(str(p) for p in parts).encode()).hexdigest()[:16]
-
-
-def quaternion(yaw: float) -> list[float]:
-    """(w, x, y, z) of a rotation by ``yaw`` about z (pyquaternion's order)."""
-    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
-
-
-def _yaw(quaternion: Sequence[float]) -> float:
-    """Yaw (rad) of a (w, x, y, z) quaternion, as pyquaternion's ``yaw_pitch_roll[0]``."""
-    w, x, y, z = (float(v) for v in quaternion)
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
 # ---------------------------------------------------------------------------------- write
@@ -287,7 +281,7 @@ def token_frames(
                 "map_location": map_name,
                 "vehicle_name": "prioreye-sumo",
                 "ego2global_translation": np.array([pose[0] - offset[0], pose[1] - offset[1], 0.0]),
-                "ego2global_rotation": np.array(quaternion(float(pose[2]))),
+                "ego2global_rotation": np.array(yaw_quaternion(float(pose[2]))),
                 "ego_dynamic_state": np.array(state[3:7], np.float64),
                 "driving_command": command.copy(),
                 "anns": {
@@ -343,20 +337,12 @@ def load_logs(logs_dir: str | os.PathLike, *, trusted: bool = False) -> dict[str
     trusted must be True: unpickling runs code stored in the file. ValueError (one line) for
     a missing folder, no logs, or a file that is not a list of frame dicts.
     """
-    folder = pathlib.Path(logs_dir)
-    if not trusted:
-        raise ValueError(
-            f"refusing to unpickle the logs in {folder}: pickle files can run arbitrary code; "
-            "pass trusted=True (--trusted) only for logs from a source you trust"
-        )
-    if not folder.is_dir():
-        raise ValueError(
-            f"NAVSIM log folder {folder} does not exist (expected "
-            "navsim_logs/<split>/ holding <log>.pkl files)"
-        )
-    files = sorted(folder.glob("*.pkl"))
-    if not files:
-        raise ValueError(f"{folder} holds no .pkl logs; pass a navsim_logs/<split> folder")
+    files = trusted_pickle_files(
+        logs_dir,
+        trusted=trusted,
+        what="NAVSIM logs",
+        expected="navsim_logs/<split>/ holding <log>.pkl files",
+    )
     logs = {}
     for file in files:
         with open(file, "rb") as handle:
@@ -380,7 +366,7 @@ def _ego_states_from_frames(
     """float64 [H, 8] ego states at ``ego_times`` interpolated from 2 Hz frames."""
     xy = np.array([np.asarray(f["ego2global_translation"], np.float64)[:2] for f in frames])
     xy = xy + offset
-    yaw = np.unwrap([_yaw(f["ego2global_rotation"]) for f in frames])
+    yaw = np.unwrap([quaternion_yaw(f["ego2global_rotation"]) for f in frames])
     dynamic = np.array([np.asarray(f["ego_dynamic_state"], np.float64)[:4] for f in frames])
     yaw_rate = np.gradient(yaw, frame_times) if len(frames) > 1 else np.zeros(len(frames))
     columns = [
@@ -422,7 +408,7 @@ def scene_token_from_frames(
 
     def frame_pose(frame: dict) -> np.ndarray:
         xy = np.asarray(frame["ego2global_translation"], np.float64)[:2] + offset
-        return np.array([xy[0], xy[1], _yaw(frame["ego2global_rotation"])])
+        return np.array([xy[0], xy[1], quaternion_yaw(frame["ego2global_rotation"])])
 
     poses = np.array([frame_pose(f) for f in frames])
     pose = poses[now]
@@ -816,7 +802,7 @@ def _continued(
             [
                 [
                     *(np.asarray(f["ego2global_translation"], np.float64)[:2] + offset),
-                    _yaw(f["ego2global_rotation"]),
+                    quaternion_yaw(f["ego2global_rotation"]),
                 ]
                 for f in frames
             ]

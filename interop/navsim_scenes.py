@@ -46,6 +46,12 @@ import pickle
 from collections.abc import Sequence
 
 import numpy as np
+import shapely
+import yaml
+from numpy._core import multiarray
+from numpy._core.numeric import _frombuffer as frombuffer
+
+from roads.geometry import to_frame, yaw_quaternion
 
 # nuPlan classes a synthetic scene's extended data holds (module -> class names).
 NUPLAN_CLASSES = {
@@ -126,8 +132,6 @@ def _record_class(module: str, name: str) -> type:
 
 def _frombuffer(buffer, dtype, shape, order):
     """numpy's protocol-5 array reconstruction, refusing object dtypes (pointers from bytes)."""
-    from numpy._core.numeric import _frombuffer as frombuffer
-
     if np.dtype(dtype).hasobject:
         raise pickle.UnpicklingError("an object array stored as raw bytes is refused")
     return frombuffer(buffer, dtype, shape, order)
@@ -135,8 +139,6 @@ def _frombuffer(buffer, dtype, shape, order):
 
 def _from_wkb(data, *args, **kwargs):
     """A shapely geometry from WKB bytes (data only, nothing else is passed on)."""
-    import shapely
-
     return shapely.from_wkb(data)
 
 
@@ -152,8 +154,6 @@ def _path(*parts) -> str:
 
 
 def _allowed_globals() -> dict[tuple[str, str], object]:
-    from numpy._core import multiarray
-
     allowed: dict[tuple[str, str], object] = {
         ("numpy", "ndarray"): np.ndarray,
         ("numpy", "dtype"): np.dtype,
@@ -228,24 +228,37 @@ def load_synthetic_scene(path: str | os.PathLike, *, trusted: bool = False) -> d
     return scene
 
 
+def trusted_pickle_files(
+    folder: str | os.PathLike, *, trusted: bool, what: str, expected: str
+) -> list[pathlib.Path]:
+    """The ``*.pkl`` files of `folder` (sorted), once the caller says they are `trusted`.
+    ValueError (one line) when not trusted (unpickling runs code stored in the files), and
+    for a missing folder (`expected` says what it should hold) or one without `.pkl` files;
+    `what` names the files ("logs", "synthetic scenes")."""
+    folder = pathlib.Path(folder)
+    if not trusted:
+        raise ValueError(
+            f"refusing to unpickle the {what} in {folder}: pickle files can run arbitrary "
+            "code; pass trusted=True (--trusted) only for files from a source you trust"
+        )
+    if not folder.is_dir():
+        raise ValueError(f"{what} folder {folder} does not exist (expected {expected})")
+    files = sorted(folder.glob("*.pkl"))
+    if not files:
+        raise ValueError(f"{folder} holds no .pkl {what}; pass a folder of {expected}")
+    return files
+
+
 def load_synthetic_scenes(folder: str | os.PathLike, *, trusted: bool = False) -> dict[str, dict]:
     """Every ``*.pkl`` synthetic scene of a folder (``synthetic_scene_pickles``), by its
     ``initial_token``. ValueError for a missing or empty folder (and as
     :func:`load_synthetic_scene`)."""
-    folder = pathlib.Path(folder)
-    if not trusted:
-        raise ValueError(
-            f"refusing to unpickle the synthetic scenes in {folder}: pickle files can run code;"
-            " pass trusted=True (--trusted) only for files from a source you trust"
-        )
-    if not folder.is_dir():
-        raise ValueError(
-            f"synthetic scene folder {folder} does not exist (expected "
-            "synthetic_scene_pickles/ holding <token>.pkl files)"
-        )
-    files = sorted(folder.glob("*.pkl"))
-    if not files:
-        raise ValueError(f"{folder} holds no .pkl synthetic scenes")
+    files = trusted_pickle_files(
+        folder,
+        trusted=trusted,
+        what="synthetic scenes",
+        expected="synthetic_scene_pickles/ holding <token>.pkl files",
+    )
     scenes = {}
     for file in files:
         scene = load_synthetic_scene(file, trusted=True)
@@ -257,8 +270,6 @@ def read_two_stage_mapping(path: str | os.PathLike) -> list[tuple[str, str, list
     """``reactive_all_mapping`` of a NAVSIM ``train_test_split`` yaml: (original token, its
     0.5 s predecessor, [(stage-2 token, stage-2 token 0.5 s before it), ...]) per entry.
     ValueError (one line) for a file without it."""
-    import yaml
-
     path = pathlib.Path(path)
     if not path.is_file():
         raise ValueError(
@@ -320,8 +331,6 @@ def _track(record: NuplanRecord) -> tuple[np.ndarray, str, str, str, np.ndarray]
 
 def _frame_of_tracks(detections: NuplanRecord, pose: np.ndarray) -> dict:
     """NAVSIM ``anns`` (ego frame of ``pose``) of one nuPlan DetectionsTracks record."""
-    from roads.geometry import to_frame
-
     holder = detections.get("tracked_objects")
     objects = holder.get("tracked_objects") if isinstance(holder, NuplanRecord) else holder
     rows = [_track(o) for o in (objects or [])]
@@ -364,8 +373,6 @@ def synthetic_frames(
     scene has no ego future; the boxes are expressed in that frame). ValueError (one line)
     for a scene with other history lengths, poses not in the global frame, or too few
     future frames."""
-    from interop.navsim_logs import quaternion
-
     meta = scene["scene_metadata"]
     if int(meta.get("num_history_frames", history_frames)) != history_frames:
         raise ValueError(
@@ -390,7 +397,7 @@ def synthetic_frames(
                 "scene_token": str(meta["scene_token"]),
                 "map_location": str(meta["map_name"]),
                 "ego2global_translation": np.array([pose[0], pose[1], 0.0]),
-                "ego2global_rotation": np.array(quaternion(float(pose[2]))),
+                "ego2global_rotation": np.array(yaw_quaternion(float(pose[2]))),
                 "ego_dynamic_state": np.concatenate(
                     [
                         np.asarray(status["ego_velocity"], np.float64)[:2],

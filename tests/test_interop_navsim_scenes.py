@@ -12,12 +12,12 @@ import shapely
 
 from eval.runner import ScoredSplit, score_plans, two_stage_groups
 from interop.__main__ import main
-from interop.navsim_logs import import_navsim, quaternion
+from interop.navsim_logs import import_navsim
 from interop.navsim_scenes import NuplanRecord, load_synthetic_scene, read_two_stage_mapping
 from interop.navsim_scores import read_table
 from interop.nuplan_map import read_roadmap, write_gpkg
 from roads import netgenerate
-from roads.geometry import to_frame, wrap_angle
+from roads.geometry import to_frame, wrap_angle, yaw_quaternion
 from roads.roadmap import RoadMap
 
 FRAMES = 21  # 10 s at 2 Hz: an original scene at frame 4, its stage-2 scenes at frame 12
@@ -165,7 +165,7 @@ def world(tmp_path_factory):
                 "scene_token": "s",
                 "map_location": "grid-city",
                 "ego2global_translation": np.array([*xy, 0.0]),
-                "ego2global_rotation": np.array(quaternion(yaw)),
+                "ego2global_rotation": np.array(yaw_quaternion(yaw)),
                 "ego_dynamic_state": np.array([4.0, 0.0, 0.0, 0.0]),
                 "driving_command": np.array([0, 1, 0, 0]),
                 "anns": {
