@@ -45,6 +45,7 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 import shapely
+from tqdm import tqdm
 
 from roads.lane_graph import SUMO_DEFAULT_SPEED, SUMO_DEFAULT_WIDTH, LaneGraph
 from roads.roadmap import LightLink, RoadMap
@@ -243,6 +244,8 @@ def unsynced_sqlite() -> Iterator[None]:
 
     For files renamed into place once complete, where the syncs buy nothing.
     """
+    # GDAL (pyogrio) only where a GeoPackage is read or written: ~0.3 s of import (python
+    # -X importtime, load ~7) that interop.navsim_logs and `python -m interop` otherwise pay.
     import pyogrio
 
     previous = pyogrio.get_gdal_config_option("OGR_SQLITE_SYNCHRONOUS")
@@ -270,7 +273,7 @@ class _Layer:
         self.geometries.append(geometry)
 
     def write(self, path: pathlib.Path, crs: str) -> None:
-        from pyogrio.raw import write
+        from pyogrio.raw import write  # GDAL: see unsynced_sqlite
 
         fields, names, masks = [], [], []
         for key, column in self.columns.items():
@@ -576,8 +579,6 @@ def write_gpkg(
     temporary = path.with_suffix(".tmp.gpkg")
     if temporary.exists():
         temporary.unlink()
-    from tqdm import tqdm
-
     with unsynced_sqlite():
         for layer in tqdm(
             layers.values(), desc=f"write {map_name}", unit="layer", disable=not progress
@@ -611,7 +612,7 @@ def write_gpkg(
 
 def _read_layer(path: pathlib.Path, name: str, available: set[str], required: bool = True):
     """(crs, geometries (shapely array or None), {column: array}, fids) of one layer."""
-    from pyogrio.raw import read
+    from pyogrio.raw import read  # GDAL: see unsynced_sqlite
 
     if name not in available:
         if required:
@@ -657,7 +658,7 @@ def read_roadmap(
     GpkgLayoutError (one line) for a wrong layout, a missing layer or a geographic or
     inconsistent CRS.
     """
-    import pyogrio
+    import pyogrio  # GDAL: see unsynced_sqlite
 
     if ids not in ("auto", "nuplan", "source"):
         raise ValueError(f"ids must be 'auto', 'nuplan' or 'source', got {ids!r}")

@@ -84,6 +84,18 @@ def rear_axle_to_center(
     return shift_along_heading(rear_xy, yaw, params.rear_axle_to_center)
 
 
+def yaw_quaternion(yaw: float) -> list[float]:
+    """(w, x, y, z) of a rotation by `yaw` (rad) about z (pyquaternion's order, as nuPlan
+    and NAVSIM store ``ego2global_rotation``)."""
+    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
+
+
+def quaternion_yaw(quaternion) -> float:
+    """Yaw (rad) of a (w, x, y, z) quaternion, as pyquaternion's ``yaw_pitch_roll[0]``."""
+    w, x, y, z = (float(v) for v in quaternion)
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
 def to_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Express map-frame poses in the frame of `origin`.
 
@@ -99,6 +111,14 @@ def to_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     if poses.shape[-1] == 3:
         out = np.concatenate([out, wrap_angle(poses[..., 2] - origin[2])[..., None]], axis=-1)
     return out
+
+
+def boxes_to_frame(boxes: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """float64 copy of boxes [A, K >= 3] (x, y, yaw, then sizes: length, width, ...) with
+    their poses in the frame of `origin` [3] (`to_frame`); the other columns kept."""
+    local = np.asarray(boxes, dtype=np.float64).copy()
+    local[:, :3] = to_frame(local[:, :3], np.asarray(origin, dtype=np.float64))
+    return local
 
 
 def from_frame(local: np.ndarray, origin: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ from roads import (
     to_frame,
     wrap_angle,
 )
+from roads.geometry import boxes_to_frame, quaternion_yaw, yaw_quaternion
 from roads.navsim import FORWARD, LEFT, RIGHT, UNKNOWN
 
 
@@ -71,3 +72,18 @@ def test_resolve_network(tmp_path):
     assert resolve_network(path) == (path, "tiny.net.xml")
     with pytest.raises(ValueError, match="'.*missing.net.xml' does not exist; pass 'berlin'"):
         resolve_network(tmp_path / "missing.net.xml")
+
+
+def test_yaw_quaternion_round_trip():
+    np.testing.assert_allclose(yaw_quaternion(np.pi / 2), [np.sqrt(0.5), 0, 0, np.sqrt(0.5)])
+    for yaw in (-3.0, -1.0, 0.0, 0.5, 3.0):
+        assert abs(quaternion_yaw(yaw_quaternion(yaw)) - yaw) < 1e-12
+
+
+def test_boxes_to_frame_moves_the_pose_and_keeps_the_sizes():
+    boxes = np.array([[12.0, 5.0, np.pi / 2, 4.5, 1.8], [10.0, 7.0, 0.0, 3.0, 2.0]])
+    local = boxes_to_frame(boxes, np.array([10.0, 5.0, np.pi / 2]))
+    # Ego at (10, 5) facing +y: the first box is 2 m to its right, aligned with it.
+    np.testing.assert_allclose(local[0], [0.0, -2.0, 0.0, 4.5, 1.8], atol=1e-12)
+    np.testing.assert_allclose(local[1], [2.0, 0.0, -np.pi / 2, 3.0, 2.0], atol=1e-12)
+    assert boxes[0, 0] == 12.0  # a copy: the input is unchanged
