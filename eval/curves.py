@@ -18,7 +18,12 @@ import pathlib
 import sys
 from collections.abc import Mapping, Sequence
 
-import numpy as np
+import matplotlib
+
+matplotlib.use("Agg")  # files only, as eval.plots
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
 from train.workdir import METRICS_CSV
 
@@ -128,11 +133,6 @@ def curve_table(curves: Sequence[Curve], *, metric: str = "val/epdms") -> str:
 
 def curve_plot(curves: Sequence[Curve], path: str | pathlib.Path) -> pathlib.Path:
     """PNG with two panels: training loss and val EPDMS (percent) against steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.6))

@@ -131,6 +131,8 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    # After parsing: eval.cli brings the scorer, the runner and matplotlib, ~14 s of import
+    # (python -X importtime, load ~7), so --help and a bad flag answer at once.
     from eval.cli import run_cli
 
     try:

@@ -59,7 +59,15 @@ import shapely
 from tqdm import tqdm
 
 from cluster import IN_PROCESS, WorkerOptions, add_worker_flags, map_tasks, options_from
-from eval.scoring import MapContext, PreparedToken, ScoringConfig, TokenScore, score_tokens
+from eval import adapter
+from eval.scoring import (
+    MapContext,
+    PreparedToken,
+    ScoringConfig,
+    TokenScore,
+    prepare_token,
+    score_tokens,
+)
 from eval.scoring.geometry import Tracks
 from eval.scoring.inputs import validate_poses
 from eval.scoring.metrics import RowMetrics
@@ -72,6 +80,7 @@ from folders import (
     writer_lock,
 )
 from roads.navsim import FUTURE_POSES
+from scenes.dataset import open_split
 
 FORMAT = "prioreye-metric-cache"
 FORMAT_VERSION = 1
@@ -129,8 +138,6 @@ def cache_key(split_dir: str | os.PathLike, config: ScoringConfig) -> dict:
 def _opened(directory: str, mtime_ns: int, verify: bool = True) -> tuple[Any, Any]:
     """(split, roadmap) of a split directory, once per worker process (keyed by the
     manifest's mtime, so a regenerated split is read again)."""
-    from scenes.dataset import open_split
-
     split = open_split(directory, verify="full" if verify else "size")
     return split, split.roadmap()
 
@@ -152,8 +159,6 @@ def prepare_tokens(
     why `prepare_token` refused a built scene (ValueError; its PreparedToken is None and
     its rows come back invalid with the reason).
     """
-    from eval import adapter
-    from eval.scoring import prepare_token
 
     scenes, prepared, failures, not_prepared = [], [], {}, {}
     for index in indices:
@@ -387,8 +392,6 @@ def build_metric_cache(
     (the same bytes). ValueError before any work for a split that is not a finished split,
     FolderBusyError when another process writes the same cache.
     """
-    from scenes.dataset import open_split
-
     split_dir = pathlib.Path(split_dir)
     out = pathlib.Path(out) if out is not None else default_location(split_dir)
     key = cache_key(split_dir, config)

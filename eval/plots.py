@@ -15,6 +15,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from eval.report import Delta, Stat, Table  # noqa: E402
+from eval.runner import best_and_worst  # noqa: E402
+from scenes.plot import bev  # noqa: E402
 
 
 def bar_series(table: Table) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
@@ -87,8 +89,6 @@ def bev_figure(
 
     plans: name -> float [8, 3] ego-frame poses (x, y m, heading rad), drawn by `scenes.plot`.
     """
-    from scenes.plot import bev
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(5, 5))
@@ -117,8 +117,6 @@ def best_worst_figures(
     float [T, 8, 3] plans drawn in every figure (`scenes.plot.bev` adds the human log). Files:
     `bev_<name>_best<k>.png`, `bev_<name>_worst<k>.png`.
     """
-    from eval.runner import best_and_worst
-
     best, worst = best_and_worst(candidates, scores, count)
     roadmap = split.roadmap()
     paths = []

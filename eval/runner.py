@@ -46,6 +46,7 @@ from eval.scoring import (
 )
 from eval.scoring.pdm_closed import trajectory_to_plan
 from roads.navsim import FUTURE_POSES
+from scenes.dataset import open_split
 from train import workdir as train_workdir
 from train.config import load_json
 
@@ -108,8 +109,6 @@ class ScoredSplit:
         cache if an explicitly given `metric_cache` is missing, damaged or stale (without
         `build_metric_cache`).
         """
-        from scenes.dataset import open_split
-
         directory = pathlib.Path(directory)
         if not directory.is_dir():
             raise ValueError(
@@ -209,6 +208,8 @@ def plan_split(
     seeds. `retriever` may be passed to reuse one across conditions; otherwise it is
     built from `bank_dir` as the planner was trained.
     """
+    # JAX (flax.struct in train.pipeline): ~11 s of import (python -X importtime, load ~7)
+    # that scoring a split's references or a cache does not need.
     from train.pipeline import build_batch
 
     if batch_size < 1:

@@ -13,6 +13,7 @@ import numpy as np
 
 from folders import VERIFY_LEVELS
 from memory_bank.bank import DEFAULT_SPACING, EMBEDDING_DTYPES, Imperfections, MemoryBank
+from memory_bank.importers import import_pickle_bank
 from memory_bank.numbers import number_arg
 from memory_bank.plugins import make_encoder, make_renderer
 from memory_bank.retrieval import NUM_PRIORS, STRATEGIES, Retriever
@@ -299,8 +300,6 @@ def _query(args: argparse.Namespace) -> int:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from memory_bank.importers import import_pickle_bank
-
     graph = LaneGraph.from_sumo(resolve_network(args.network)[0])
     bank = import_pickle_bank(
         args.pickle,

@@ -21,8 +21,8 @@ import dataclasses
 import numpy as np
 
 from memory_bank.numbers import check_number
-from roads.geometry import from_frame, to_frame
-from scenes.observation import ObservationConfig, paint_lights, pixel_grid
+from roads.geometry import boxes_to_frame
+from scenes.observation import ObservationConfig, ground_under, paint_lights, pixel_grid
 from scenes.world import CROSSWALK, MARKING, ROAD, STOP_LINE, WorldRaster
 
 BEV_CLASSES = ("offroad", "road", "marking", "vehicle", "stop_light", "go_light")
@@ -88,9 +88,7 @@ def render_bev(
     or None. grid: `config.grid()`, passed to reuse it across tokens.
     """
     grid = config.grid() if grid is None else grid
-    local = grid.reshape(-1, 2)
-    world_xy = from_frame(local, np.asarray(pose, dtype=np.float64))
-    surface = world.lookup(world_xy)
+    local, world_xy, surface = ground_under(world, pose, grid)
     labels = _SURFACE_TO_BEV[surface]
     if light_states is not None:
         paint_lights(
@@ -104,9 +102,7 @@ def render_bev(
             LIGHT_LABELS,
         )
     if len(agent_boxes):
-        boxes = np.asarray(agent_boxes, dtype=np.float64).copy()
-        boxes[:, :3] = to_frame(boxes[:, :3], np.asarray(pose, dtype=np.float64))
-        labels[points_in_boxes(local, boxes)] = VEHICLE_CLASS
+        labels[points_in_boxes(local, boxes_to_frame(agent_boxes, pose))] = VEHICLE_CLASS
     return labels.reshape(grid.shape[:2])
 
 

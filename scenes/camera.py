@@ -21,7 +21,7 @@ import numpy as np
 import shapely
 
 from memory_bank.numbers import check_number
-from roads.geometry import from_frame, to_frame
+from roads.geometry import boxes_to_frame, from_frame, to_frame
 from scenes.observation import LIGHT_COLOURS, VEHICLE_COLOUR, colourise, paint_lights
 from scenes.world import WorldRaster
 
@@ -210,8 +210,7 @@ def make_camera(world: WorldRaster, config: CameraConfig | None = None):
         # Vehicles and signal heads: 3D boxes [x, y, yaw, length, width, bottom, top].
         solids, solid_rgb = [], []
         if len(agent_boxes):
-            local = np.asarray(agent_boxes, dtype=np.float64).copy()
-            local[:, :3] = to_frame(local[:, :3], pose)
+            local = boxes_to_frame(agent_boxes, pose)
             keep = (np.linalg.norm(local[:, :2] - origin[:2], axis=1) <= reach) & (
                 local[:, 0] > origin[0] - 5.0
             )

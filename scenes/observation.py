@@ -16,7 +16,7 @@ import numpy as np
 import shapely
 
 from memory_bank.numbers import check_number
-from roads.geometry import from_frame, to_frame
+from roads.geometry import boxes_to_frame, from_frame
 from scenes.world import CROSSWALK, MARKING, OFFROAD, WorldRaster
 
 # Colours (RGB, uint8) of surface classes, indexed by class id.
@@ -153,6 +153,17 @@ def paint_lights(
         rgb[inside & (classes != OFFROAD)] = colour
 
 
+def ground_under(
+    world: WorldRaster, pose: np.ndarray, grid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What lies under an ego-frame grid [..., 2] (m) at `pose` [3] (map frame): the grid's
+    points float64 [P, 2] (ego frame), the same points in the map frame [P, 2] and the
+    world's surface class under each, uint8 [P]."""
+    local = np.asarray(grid, dtype=np.float64).reshape(-1, 2)
+    world_xy = from_frame(local, np.asarray(pose, dtype=np.float64))
+    return local, world_xy, world.lookup(world_xy)
+
+
 def render_observation(
     world: WorldRaster,
     pose: np.ndarray,
@@ -169,9 +180,7 @@ def render_observation(
     """
     grid = pixel_grid(config) if grid is None else grid
     shape = grid.shape[:2]
-    local = grid.reshape(-1, 2)
-    world_xy = from_frame(local, pose)
-    classes = world.lookup(world_xy)
+    local, world_xy, classes = ground_under(world, pose, grid)
     rgb = colourise(classes, world_xy)
 
     if light_states is not None:
@@ -187,8 +196,7 @@ def render_observation(
 
     sensor = np.array([config.sensor_offset_m, 0.0])
     if len(agent_boxes):
-        local_boxes = np.asarray(agent_boxes, dtype=np.float64).copy()
-        local_boxes[:, :3] = to_frame(local_boxes[:, :3], pose)
+        local_boxes = boxes_to_frame(agent_boxes, pose)
         # Boxes wholly out of sensor range can neither be seen nor hide anything seen.
         reach = config.range_m + 0.5 * np.hypot(local_boxes[:, 3], local_boxes[:, 4])
         local_boxes = local_boxes[np.linalg.norm(local_boxes[:, :2] - sensor, axis=1) <= reach]
@@ -208,6 +216,7 @@ __all__ = [
     "VEHICLE_COLOUR",
     "colourise",
     "first_hits",
+    "ground_under",
     "paint_lights",
     "pixel_grid",
     "render_observation",

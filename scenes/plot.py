@@ -10,6 +10,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 import shapely
+from matplotlib.patches import Polygon as Patch
 
 from roads.geometry import PACIFICA, box_corners, rear_axle_to_center, to_frame
 from roads.navsim import COMMAND_NAMES
@@ -24,8 +25,6 @@ def _plot_xy(local: np.ndarray) -> np.ndarray:
 
 def _patch(ax, corners: np.ndarray, pose: np.ndarray, **style) -> None:
     """Add one map-frame polygon [k, 2] to the axes, in the ego frame of `pose`."""
-    from matplotlib.patches import Polygon as Patch
-
     ax.add_patch(Patch(_plot_xy(to_frame(corners, pose)), closed=True, **style))
 
 
