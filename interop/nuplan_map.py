@@ -48,7 +48,7 @@ import shapely
 from tqdm import tqdm
 
 from roads.lane_graph import SUMO_DEFAULT_SPEED, SUMO_DEFAULT_WIDTH, LaneGraph
-from roads.roadmap import LightLink, RoadMap
+from roads.roadmap import LightLink, RoadMap, lane_polygon, roadblocks
 
 # nuplan-devkit's default map version: the name of the json at the maps root.
 MAP_VERSION = "nuplan-maps-v1.0"
@@ -961,16 +961,9 @@ def read_roadmap(
         if polygon is not None and not polygon.is_empty:
             lane_polygons[lane] = shapely.transform(polygon, lambda xy: xy + offset)
         else:
-            line = graph.centerline(lane)
-            if len(line) < 2:
-                line = np.vstack([line, line + 1e-3])
-            lane_polygons[lane] = shapely.buffer(
-                shapely.LineString(line), float(graph.width[lane]) / 2.0, cap_style="flat"
-            )
+            lane_polygons[lane] = lane_polygon(graph, lane)
 
-    roadblock_ids = sorted(set(graph.edge_ids.tolist()))
-    block_index = {r: i for i, r in enumerate(roadblock_ids)}
-    lane_roadblock = np.array([block_index[str(e)] for e in graph.edge_ids], dtype=np.int64)
+    roadblock_ids, lane_roadblock = roadblocks(graph)
     layer_polygon = {}
     if mode == "nuplan":
         layer_polygon.update(

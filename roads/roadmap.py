@@ -219,20 +219,31 @@ def _shape(text: str) -> np.ndarray:
     return np.array([[float(v) for v in p.split(",")[:2]] for p in text.split()], dtype=np.float64)
 
 
-def _build(graph: LaneGraph, root: ElementTree.Element) -> RoadMap:
-    # Lane polygons: centerline buffered by half the width, flat ends (SCENES.md).
-    lane_polygons = np.empty(graph.num_lanes, dtype=object)
-    for lane in range(graph.num_lanes):
-        line = graph.centerline(lane)
-        if len(line) < 2:
-            line = np.vstack([line, line + 1e-3])
-        lane_polygons[lane] = shapely.buffer(
-            shapely.LineString(line), float(graph.width[lane]) / 2.0, cap_style="flat"
-        )
+def lane_polygon(graph: LaneGraph, lane: int) -> shapely.Polygon:
+    """The lane's polygon: its centerline buffered by half its width, flat ends (SCENES.md);
+    a one-point centerline is stretched by 1 mm first."""
+    line = graph.centerline(lane)
+    if len(line) < 2:
+        line = np.vstack([line, line + 1e-3])
+    return shapely.buffer(
+        shapely.LineString(line), float(graph.width[lane]) / 2.0, cap_style="flat"
+    )
 
+
+def roadblocks(graph: LaneGraph) -> tuple[list[str], np.ndarray]:
+    """(roadblock ids: the graph's edge ids, sorted; int64 [L] each lane's roadblock index)."""
     roadblock_ids = sorted(set(graph.edge_ids.tolist()))
     block_index = {r: i for i, r in enumerate(roadblock_ids)}
     lane_roadblock = np.array([block_index[str(e)] for e in graph.edge_ids], dtype=np.int64)
+    return roadblock_ids, lane_roadblock
+
+
+def _build(graph: LaneGraph, root: ElementTree.Element) -> RoadMap:
+    lane_polygons = np.empty(graph.num_lanes, dtype=object)
+    for lane in range(graph.num_lanes):
+        lane_polygons[lane] = lane_polygon(graph, lane)
+
+    roadblock_ids, lane_roadblock = roadblocks(graph)
     roadblock_polygons = np.empty(len(roadblock_ids), dtype=object)
     for i in range(len(roadblock_ids)):
         roadblock_polygons[i] = shapely.union_all(lane_polygons[lane_roadblock == i])
@@ -332,4 +343,4 @@ def _build(graph: LaneGraph, root: ElementTree.Element) -> RoadMap:
     )
 
 
-__all__ = ["LightLink", "RoadMap", "STOP_LINE_DEPTH_M"]
+__all__ = ["LightLink", "RoadMap", "STOP_LINE_DEPTH_M", "lane_polygon", "roadblocks"]
