@@ -23,6 +23,16 @@ import time
 import jax
 import numpy as np
 
+from roads import netgenerate
+from scenes.dataset import SplitConfig, generate_split, open_split
+from scenes.street_view import build_bank
+from train import parallel
+from train.config import load_file, override
+from train.experiment import build_experiment
+from train.pipeline import build_batch, make_retriever, step_indices
+from train.planners.vocabulary_scores import METRICS, VocabularyTargets
+from train.trainer import resolve, with_vocabulary
+
 
 def _matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
     a = jax.numpy.ones((size, size), jax.numpy.float32)
@@ -37,9 +47,6 @@ def _matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
 
 
 def _data(root: pathlib.Path, tokens: int) -> tuple[pathlib.Path, pathlib.Path]:
-    from roads import netgenerate
-    from scenes.dataset import SplitConfig, generate_split
-    from scenes.street_view import build_bank
 
     net = netgenerate(root, "grid", grid_number=4, grid_length=100)
     split = SplitConfig(split="bench", seed=0, tokens=tokens, window_s=(10.0, 60.0))
@@ -53,8 +60,6 @@ def _synthetic_vocabulary(built, tokens: int):
     size: a step's time does not depend on their values, and the benchmark split is too
     small for a k-means vocabulary of the demo's 256 entries (whose real targets would
     take V x T scorings)."""
-    from train.planners.vocabulary_scores import METRICS, VocabularyTargets
-    from train.trainer import with_vocabulary
 
     config = built.config
     rng = np.random.default_rng(0)
@@ -74,12 +79,6 @@ def _time_config(
     fast_compile: bool,
     overrides: list[str] = (),
 ) -> dict[str, float]:
-    from scenes.dataset import open_split
-    from train import parallel
-    from train.config import load_file, override
-    from train.experiment import build_experiment
-    from train.pipeline import build_batch, make_retriever, step_indices
-    from train.trainer import resolve
 
     config = load_file(f"{path}:{size}")
     config = dataclasses.replace(config, fast_compile=fast_compile)

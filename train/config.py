@@ -19,6 +19,7 @@ from typing import Any
 
 from memory_bank.numbers import check_number
 from roads.navsim import FUTURE_POSES
+from scenes.bev import BevConfig
 
 SIZES = ("tiny", "demo", "paper")
 
@@ -135,8 +136,6 @@ class PlannerConfig:
         """The label grid (`scenes.bev.BevConfig`) of the BEV head, None without one."""
         if self.bev_weight <= 0:
             return None
-        from scenes.bev import BevConfig
-
         return BevConfig(size=self.bev_size, range_m=self.bev_range_m)
         for channels in self.encoder_channels:
             check_number("planner.encoder_channels", channels, **_COUNT)

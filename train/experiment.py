@@ -18,6 +18,7 @@ import optax
 
 from train import checkpoint, parallel, retrofit
 from train.config import TrainConfig, from_dict, to_dict
+from train.planners.gtrs import freeze_vocabulary
 from train.state import (
     TrainState,
     build_model,
@@ -66,8 +67,6 @@ def _optimizer(config: TrainConfig, model: Any) -> optax.GradientTransformation:
     # The parameter tree the run starts from (adapters included), for the freeze labels.
     shapes = jax.eval_shape(make_init(config, model, optax.identity()), None)
     if config.retrofit is None:  # the scoring planner's vocabulary stays as it was set
-        from train.planners.gtrs import freeze_vocabulary
-
         return freeze_vocabulary(tx, shapes.params)
     return retrofit.retrofit_optimizer(
         tx, shapes.params, train_decoder=config.retrofit.train_decoder

@@ -19,7 +19,10 @@ if sys.path and pathlib.Path(sys.path[0]).resolve() == _ROOT / "train":
     sys.path[0] = str(_ROOT)
 
 
-from memory_bank.numbers import number_arg  # noqa: E402 - after the sys.path fix above
+# After the sys.path fix above (E402); train.distributed imports JAX only when it starts.
+from memory_bank.numbers import number_arg  # noqa: E402
+from train import config as config_lib  # noqa: E402
+from train import distributed  # noqa: E402
 
 
 def parser() -> argparse.ArgumentParser:
@@ -96,9 +99,6 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    from train import config as config_lib
-    from train import distributed
-
     try:
         setup = distributed.setup_from(
             coordinator=args.coordinator,
@@ -109,12 +109,13 @@ def main(argv: list[str] | None = None) -> int:
         config = config_lib.load_file(args.config)
         for assignment in args.set:
             config = config_lib.override(config, assignment)
-        # Imported after the config checks: JAX and the data libraries take seconds.
+        # Imported after the config checks: JAX and the data libraries, ~14 s of import
+        # (python -X importtime, load ~6), so a bad flag or config fails at once.
         from train.trainer import train_and_evaluate
 
         distributed.initialize(setup)
         if args.build_metric_cache and args.val_split and distributed.is_primary():
-            from eval.metric_cache import build_metric_cache
+            from eval.metric_cache import build_metric_cache  # the scorer: asked for only
 
             build_metric_cache(args.val_split, verify=not args.no_verify, progress=not args.quiet)
         result = train_and_evaluate(

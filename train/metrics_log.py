@@ -34,6 +34,7 @@ class MetricLog:
                 self._columns = next(csv.reader(handle))
         self._writer = None
         if tensorboard:
+            # Asked for only: tensorboardX is ~16 s of import (-X importtime, load ~7).
             from tensorboardX import SummaryWriter
 
             self._writer = SummaryWriter(str(self.directory / "tensorboard"))

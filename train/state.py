@@ -10,10 +10,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
+import prioreye_jax
 from train import lora
 from train.config import OptimConfig, TrainConfig
 from train.pipeline import EGO_STATUS_DIM, Batch
 from train.planners import LatentTransFuser
+from train.planners.gtrs import TrajectoryScorer
 
 
 @flax.struct.dataclass
@@ -41,8 +43,6 @@ def memory_config(config: TrainConfig) -> Any:
     """
     if not config.planner.use_priors:
         return None
-    import prioreye_jax
-
     fixed = {"dim": config.planner.width, "prior_dim": config.data.prior_dim}
     clash = {k: v for k, v in config.module.items() if k in fixed and v != fixed[k]}
     if clash:
@@ -56,8 +56,6 @@ def memory_config(config: TrainConfig) -> Any:
 def build_model(config: TrainConfig) -> Any:
     """The planner module a config describes (`planner.family`: LTF or the scoring one)."""
     if config.planner.family == "gtrs":
-        from train.planners.gtrs import TrajectoryScorer
-
         return TrajectoryScorer(config.planner, config.vocabulary, memory=memory_config(config))
     return LatentTransFuser(config.planner, memory=memory_config(config))
 

@@ -12,6 +12,7 @@ import optax
 
 from train import lora
 from train.pipeline import Batch
+from train.planners.gtrs import VOCABULARY_KEY, TrajectoryScorer, scoring_loss
 from train.state import TrainState
 
 
@@ -68,8 +69,6 @@ def make_train_step(
     ADE / FDE those of the entry it picks. lora_scale: of the retrofit's low-rank adapters,
     when the params hold any (`train.lora`).
     """
-    from train.planners.gtrs import TrajectoryScorer
-
     bev_weight = float(getattr(getattr(model, "config", None), "bev_weight", 0.0))
     sigma = model.vocabulary.sigma if isinstance(model, TrajectoryScorer) else None
     return functools.partial(
@@ -135,8 +134,6 @@ def train_step(
                 extra["trajectory_loss"] = loss
                 loss = loss + jnp.float32(bev_weight) * extra["bev_loss"]
             return loss, (poses, aux, updates, extra)
-        from train.planners.gtrs import VOCABULARY_KEY, scoring_loss
-
         poses, aux, logits = outputs
         loss, terms = scoring_loss(
             logits,

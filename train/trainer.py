@@ -14,11 +14,16 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from folders import manifest_sha256, writer_lock
+from scenes.camera import CameraConfig
+from scenes.dataset import open_split
 from train import checkpoint, distributed, parallel, retrofit
 from train.config import TrainConfig
 from train.experiment import Experiment, build_experiment, load_state
 from train.metrics_log import MetricLog, format_row
 from train.pipeline import build_batch, make_retriever, training_batches
+from train.planners import vocabulary as vocab_lib
+from train.planners import vocabulary_scores
+from train.planners.gtrs import VOCABULARY_KEY
 from train.state import TrainState
 from train.workdir import config_path, has_checkpoints
 
@@ -38,8 +43,6 @@ def resolve(config: TrainConfig, split: Any, retriever: Any) -> TrainConfig:
     camera's), Dm from the bank."""
     height, width = split.arrays["observation"].shape[1:3]
     if config.planner.observation == "front_camera":
-        from scenes.camera import CameraConfig
-
         height, width = CameraConfig().height_px, CameraConfig().width_px
     data = dataclasses.replace(config.data, image_shape=(int(height), int(width)))
     if retriever is not None:
@@ -88,8 +91,6 @@ def _vocabulary_and_targets(
     """The scoring planner's vocabulary (read from `<workdir>/vocabulary`, else the k-means
     of the split's human futures, written there) and its EPDMS targets on the split (cached
     under `target_cache_dir`, default the workdir; computed once)."""
-    from train.planners import vocabulary as vocab_lib
-    from train.planners import vocabulary_scores
 
     folder = workdir / vocab_lib.FOLDER
     settings = config.vocabulary
@@ -133,8 +134,6 @@ def _vocabulary_and_targets(
 def with_vocabulary(built: Experiment, vocabulary: np.ndarray) -> TrainState:
     """A fresh state of the scoring planner with its vocabulary set. The optimizer keeps no
     state for the frozen vocabulary, so only the parameter changes."""
-    from train.planners.gtrs import VOCABULARY_KEY
-
     state = built.initial_state()
     expected = tuple(state.params[VOCABULARY_KEY].shape)
     if tuple(vocabulary.shape) != expected:
@@ -276,8 +275,6 @@ def _train_locked(
     verify,
     target_cache_dir=None,
 ) -> TrainResult:
-    from scenes.dataset import open_split
-
     check = "full" if verify else "size"
     split = open_split(split_dir, verify=check)
     retriever = None

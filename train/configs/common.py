@@ -14,6 +14,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from scenes.camera import CameraConfig
 from train.config import DataConfig, OptimConfig, PlannerConfig, TrainConfig, VocabularyConfig
 
 # Every size cuts the 64 px raster of `python -m scenes generate` into 8x8 patches of 8 px
@@ -95,8 +96,6 @@ def _image_shape(observation: str) -> dict[str, Any]:
     """The front camera's image size (the raster's comes from the split at training)."""
     if observation != "front_camera":
         return {}
-    from scenes.camera import CameraConfig
-
     camera = CameraConfig()
     return {"image_shape": (camera.height_px, camera.width_px)}
 

@@ -28,6 +28,8 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
+from flax.core import unfreeze
 
 from train.config import PlannerConfig, VocabularyConfig
 from train.planners.ltf import DecoderLayer, PatchEncoder, state_tokens
@@ -188,8 +190,6 @@ def freeze_vocabulary(base: Any, params: Any) -> Any:
     """The optax transformation `base` on every parameter but the vocabulary, which gets
     zero updates (and so no weight decay either): it stays the k-means entries it was set
     to."""
-    import optax
-    from flax.core import unfreeze
 
     labels = {
         name: jax.tree.map(lambda _, n=name: "freeze" if n == VOCABULARY_KEY else "train", sub)

@@ -23,6 +23,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from prioreye_jax.flax import MemoryAugmentation
+from scenes.bev import BEV_CLASSES
 from train.config import PlannerConfig
 
 # TransFuser bounds the heading output with tanh * pi (navsim transfuser_model.py).
@@ -238,8 +240,6 @@ def state_tokens(
         return tokens, {}
     if priors is None or planner.memory is None:
         raise ValueError("this planner uses priors (use_priors=True): pass (V, X, mask)")
-    from prioreye_jax.flax import MemoryAugmentation
-
     embeddings, positions, mask = priors
     return MemoryAugmentation(planner.memory, name="memory")(
         tokens, embeddings, positions, mask, train=train
@@ -291,8 +291,6 @@ class LatentTransFuser(nn.Module):
                     name="fusion",
                 )(perception, train=train)
             if cfg.bev_weight > 0:
-                from scenes.bev import BEV_CLASSES
-
                 # Built whenever the config has it, so train and eval share one tree.
                 bev_logits = BevHead(
                     cfg.token_grid,

@@ -57,6 +57,8 @@ def score_vocabulary(scene: Any, prepared: Any, vocabulary: np.ndarray) -> np.nd
     frame) as a plan on one token (`eval.scoring.Scene` and its `prepare_token`); NaN rows
     where the scorer could not score an entry. The single place that scores many plans of
     one token, through the scorer's batched path (one simulation loop for all entries)."""
+    # The scorer only where targets are computed: eval.scoring (scipy) adds ~18-30 s to the
+    # import of train.planners.gtrs, and so of train (python -X importtime, load ~7).
     from eval.scoring import score_tokens
 
     count = len(vocabulary)
@@ -80,7 +82,7 @@ def score_tokens_of(
     """(scores float32 [n, V, M], valid bool [n]) of tokens `indices` of an open split: a
     token whose scene or reference cannot be built, or with an entry the scorer rejects, is
     invalid (scores 0)."""
-    from eval import adapter
+    from eval import adapter  # the scorer and its adapter: see score_vocabulary
     from eval.scoring import prepare_token
 
     scores = np.zeros((len(indices), len(vocabulary), len(METRICS)), dtype=np.float32)
@@ -100,7 +102,7 @@ def score_tokens_of(
 def cache_key(split_dir: str | os.PathLike, vocabulary: np.ndarray) -> str:
     """What the targets depend on: the split's manifest (every file's sha256), the
     vocabulary's values, the scorer's constants and this format's version."""
-    from eval.scoring import ScoringConfig
+    from eval.scoring import ScoringConfig  # the scorer: see score_vocabulary
 
     digest = hashlib.sha256(str(manifest_sha256(split_dir)).encode())
     digest.update(vocabulary_digest(vocabulary).encode())
