@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from eval import conditions, curves, plots, report, report_files, runner
+from eval import conditions, curves, headroom, plots, report, report_files, runner
 from eval.cache import REFERENCE, EvaluationCache
 from eval.demo_config import (
     BASELINE,
@@ -273,6 +273,66 @@ def evaluate_models(
     return records
 
 
+# Table 1's LTF-family rows whose plans the headroom analysis rescores (`eval.headroom`).
+HEADROOM_MODELS = (BASELINE, PRIOREYE, BLIND, ORACLE)
+HEADROOM_SPLIT = "test"
+
+
+def headroom_records(
+    config: DemoConfig,
+    splits: dict[str, pathlib.Path],
+    workdirs: dict[tuple[str, int], pathlib.Path],
+    cache: pathlib.Path,
+    *,
+    quiet: bool,
+) -> list[Evaluation]:
+    """Stage 5: the nominal test plans of Table 1's LTF-family models rescored with the
+    path on the logged route and at the human's pace (`eval.headroom`), cached beside the
+    evaluations with the same keys."""
+    store = EvaluationCache(cache)
+    split_dir = splits[HEADROOM_SPLIT]
+    prefix = split_key(split_dir)
+    chosen = headroom.VARIANTS[1:]
+    records: list[Evaluation] = []
+    opened = lines = None
+    for model in HEADROOM_MODELS:
+        if model not in config.models:
+            continue
+        for seed in config.seeds:
+            key = f"{prefix}/{train_workdir.run_key(workdirs[(model.label, seed)])}"
+            names = [headroom.condition_name(v) for v in chosen]
+            found = [store.get(model.label, seed, HEADROOM_SPLIT, n, key) for n in names]
+            if all(r is not None for r in found):
+                records += found
+                continue
+            saved = store.plans_and_scores(model.label, seed, HEADROOM_SPLIT)
+            if saved is None:
+                continue
+            if opened is None:
+                opened = runner.ScoredSplit.open(split_dir, name=HEADROOM_SPLIT)
+                lines = headroom.centerlines(opened)
+            say(f"headroom {model.label} seed {seed} on {HEADROOM_SPLIT}")
+            for record in headroom.evaluate(
+                opened, {(model.label, seed): saved[0]}, lines=lines, which=chosen
+            ):
+                store.put(record, key, [])
+                records.append(record)
+    return records
+
+
+def distance_table(
+    config: DemoConfig, splits: dict[str, pathlib.Path], records: Sequence[Evaluation]
+) -> report.Table:
+    """Table 1's paired differences on test within bins of the logged driver's 4 s
+    distance against the raster's range (`eval.headroom.by_distance`)."""
+    blind = BLIND.label if BLIND in config.models else None
+    split = runner.ScoredSplit.open(splits[HEADROOM_SPLIT], name=HEADROOM_SPLIT)
+    contrasts = report.table1_contrasts(
+        records, split=HEADROOM_SPLIT, baseline=BASELINE.label, blind=blind
+    )
+    return headroom.by_distance(records, split, contrasts)
+
+
 def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[report.Table]:
     """The paper's tables from the records: Table 1 on test and navhard, Table 3 and 4 on
     navhard, Table 5 on val (the rows whose models this size trains), each followed by
@@ -325,12 +385,16 @@ def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[repor
         ),
     ]
     rows = [(d, c, m.label) for d, c, m in config.ablation_rows]
-    tables.append(report.table5(records, split="val", baseline=base, groups=rows))
+    if rows:  # a size without ablations (e.g. `--models blind,oracle`) has no Table 5
+        tables.append(report.table5(records, split="val", baseline=base, groups=rows))
     tables += paired(
         report.table5_contrasts(split="val", baseline=base, reference=full, groups=rows),
         "table5_val_paired",
         "Table 5, paired differences on val",
     )
+    labels = [m.label for m in HEADROOM_MODELS if m in config.models]
+    if any(r.condition.startswith(headroom.CONDITION_PREFIX) for r in records):
+        tables += headroom.tables(records, HEADROOM_SPLIT, labels)
     claims = report.paper_claims(
         baseline=base,
         full=full,
@@ -397,13 +461,43 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data", default=None, help="bank and splits (default data/<size>)")
     p.add_argument("--runs", default=None, help="checkpoints and report (default runs/<size>)")
+    p.add_argument(
+        "--models",
+        default=None,
+        help="comma-separated configurations of the size to train and score (e.g. "
+        "blind,oracle for Table 1's references; baseline and prioreye are always in)",
+    )
+    p.add_argument("--seeds", default=None, help="comma-separated training seeds (e.g. 0,1,2)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="training steps of every model instead of the size's (use another --runs)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
+
+
+def _integers(flag: str, text: str) -> list[int]:
+    """`"0,1,2"` -> [0, 1, 2]; ValueError naming `flag` otherwise."""
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated integers, got {text!r}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     config = get_config(args.size)
+    try:
+        config = config.select(
+            models=None if args.models is None else [m for m in args.models.split(",") if m],
+            seeds=None if args.seeds is None else _integers("--seeds", args.seeds),
+            steps=args.steps,
+        )
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     suffix = ""
     if args.network is not None:
         try:
@@ -434,8 +528,12 @@ def main(argv: list[str] | None = None) -> int:
     records = evaluate_models(
         config, splits, bank, workdirs, runs_dir / "evaluations", quiet=args.quiet
     )
+    records += headroom_records(
+        config, splits, workdirs, runs_dir / "evaluations", quiet=args.quiet
+    )
     t = lap("evaluation", t)
     tables = make_tables(config, records)
+    tables.append(distance_table(config, splits, records))
     out = runs_dir / "report"
     path = report_files.write_report(out, tables, records)
     figures = scene_figures(config, splits, runs_dir / "evaluations", out)
