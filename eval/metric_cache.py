@@ -49,7 +49,6 @@ import hashlib
 import json
 import os
 import pathlib
-import shutil
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -60,17 +59,28 @@ import shapely
 from tqdm import tqdm
 
 from cluster import IN_PROCESS, WorkerOptions, add_worker_flags, map_tasks, options_from
-from eval.scoring import MapContext, PreparedToken, ScoringConfig, TokenScore, score_tokens
+from eval import adapter
+from eval.scoring import (
+    MapContext,
+    PreparedToken,
+    ScoringConfig,
+    TokenScore,
+    prepare_token,
+    score_tokens,
+)
 from eval.scoring.geometry import Tracks
 from eval.scoring.inputs import validate_poses
 from eval.scoring.metrics import RowMetrics
 from folders import (
-    checked_files,
-    remember_sha256,
-    sha256_file,
+    MANIFEST,
+    check_verify,
+    read_array_folder,
+    read_manifest,
+    write_array_folder,
     writer_lock,
 )
 from roads.navsim import FUTURE_POSES
+from scenes.dataset import open_split
 
 FORMAT = "prioreye-metric-cache"
 FORMAT_VERSION = 1
@@ -78,7 +88,6 @@ FORMAT_VERSION = 1
 # builds scenes from splits) computes something else for the same split and config, so an
 # older cache is rebuilt instead of served.
 REFERENCE_VERSION = 1
-MANIFEST = "manifest.json"
 # Tokens per worker task: large enough that Ray's per-task cost (ms) is small against the
 # preparation (tens of ms per token).
 TILE = 64
@@ -129,8 +138,6 @@ def cache_key(split_dir: str | os.PathLike, config: ScoringConfig) -> dict:
 def _opened(directory: str, mtime_ns: int, verify: bool = True) -> tuple[Any, Any]:
     """(split, roadmap) of a split directory, once per worker process (keyed by the
     manifest's mtime, so a regenerated split is read again)."""
-    from scenes.dataset import open_split
-
     split = open_split(directory, verify="full" if verify else "size")
     return split, split.roadmap()
 
@@ -152,8 +159,6 @@ def prepare_tokens(
     why `prepare_token` refused a built scene (ValueError; its PreparedToken is None and
     its rows come back invalid with the reason).
     """
-    from eval import adapter
-    from eval.scoring import prepare_token
 
     scenes, prepared, failures, not_prepared = [], [], {}, {}
     for index in indices:
@@ -387,8 +392,6 @@ def build_metric_cache(
     (the same bytes). ValueError before any work for a split that is not a finished split,
     FolderBusyError when another process writes the same cache.
     """
-    from scenes.dataset import open_split
-
     split_dir = pathlib.Path(split_dir)
     out = pathlib.Path(out) if out is not None else default_location(split_dir)
     key = cache_key(split_dir, config)
@@ -448,14 +451,10 @@ def _check_target(out: pathlib.Path) -> None:
 def _current(out: pathlib.Path, key: dict) -> bool:
     """Whether `out` holds a finished cache of this key (manifest only)."""
     try:
-        manifest = json.loads((out / MANIFEST).read_text())
+        manifest = read_manifest(out, kind=FORMAT, version=FORMAT_VERSION)
     except (OSError, ValueError):
         return False
-    return (
-        manifest.get("format") == FORMAT
-        and manifest.get("format_version") == FORMAT_VERSION
-        and manifest.get("key") == key
-    )
+    return manifest.get("key") == key
 
 
 def _write(
@@ -466,20 +465,6 @@ def _write(
     split_dir: pathlib.Path,
 ) -> None:
     """Write the arrays and the manifest into a folder beside `out`, then swap it in."""
-    partial = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
-    files = {}
-    for name, array in arrays.items():
-        path = partial / f"{name}.npy"
-        np.save(path, array, allow_pickle=False)
-        digest = sha256_file(path)
-        files[path.name] = {
-            "sha256": digest,
-            "shape": list(array.shape),
-            "dtype": str(array.dtype),
-            "bytes": path.stat().st_size,
-        }
     status = arrays["status"]
     manifest = {
         "format": FORMAT,
@@ -494,19 +479,9 @@ def _write(
             "not_prepared": int(np.sum(status == NOT_PREPARED)),
             "polygons": int(len(arrays["polygon_offsets"]) - 1),
         },
-        "files": files,
     }
-    temporary = partial / f"{MANIFEST}.tmp"
-    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(temporary, partial / MANIFEST)
-    old = out.with_name(f".{out.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
-    if out.exists():
-        os.replace(out, old)
-    os.replace(partial, out)
-    shutil.rmtree(old, ignore_errors=True)
-    for name in files:  # the verdicts of the files at their final place
-        remember_sha256(out / name, files[name]["sha256"])
+    # The cache's manifest names its files with their suffix ("token.npy").
+    write_array_folder(out, {f"{name}.npy": array for name, array in arrays.items()}, manifest)
 
 
 # ----------------------------------------------------------------------------- read
@@ -690,34 +665,16 @@ def _not_prepared_row(
 
 
 def _read(directory: pathlib.Path, verify: str) -> MetricCache:
-    """Open a cache folder: files present, sizes (and sha256 with verify="full")."""
-    manifest_path = directory / MANIFEST
-    rebuild = "rebuild it with `python -m eval.metric_cache build --split SPLIT`"
-    if not manifest_path.is_file():
-        raise ValueError(
-            f"{directory} has no {MANIFEST}: not a metric cache, or its build "
-            f"did not finish; {rebuild}"
-        )
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except (ValueError, UnicodeDecodeError) as error:
-        raise ValueError(f"{manifest_path} is not valid JSON ({error}); {rebuild}") from None
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"{manifest_path}: format {manifest.get('format')!r} version "
-            f"{manifest.get('format_version')!r}; this code reads {FORMAT!r} "
-            f"v{FORMAT_VERSION}; {rebuild}"
-        )
-    arrays = {}
-    for file, path in checked_files(
-        directory, manifest, verify=verify, what="metric cache file", remedy=rebuild
-    ).items():
-        try:
-            arrays[file[: -len(".npy")]] = np.load(path, mmap_mode="r", allow_pickle=False)
-        except (ValueError, OSError) as error:
-            raise ValueError(
-                f"metric cache file {path} cannot be read ({error}); {rebuild}"
-            ) from None
+    """Open a cache folder: format, version, files present, sizes (and sha256 with
+    verify="full"), shapes and dtypes."""
+    manifest, arrays = read_array_folder(
+        directory,
+        kind=FORMAT,
+        version=FORMAT_VERSION,
+        verify=verify,
+        what="metric cache",
+        remedy="rebuild it with `python -m eval.metric_cache build --split SPLIT`",
+    )
     return MetricCache(directory=directory, manifest=manifest, arrays=arrays)
 
 
@@ -736,8 +693,7 @@ def open_metric_cache(
     another split (its manifest's bytes) or another ScoringConfig: it is refused, never
     served.
     """
-    if verify not in ("none", "size", "full"):
-        raise ValueError(f"verify must be 'none', 'size' or 'full', got {verify!r}")
+    check_verify(verify)
     directory = pathlib.Path(directory)
     cache = _read(directory, verify)
     key = cache_key(split_dir, config)

@@ -45,9 +45,10 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 import shapely
+from tqdm import tqdm
 
 from roads.lane_graph import SUMO_DEFAULT_SPEED, SUMO_DEFAULT_WIDTH, LaneGraph
-from roads.roadmap import LightLink, RoadMap
+from roads.roadmap import LightLink, RoadMap, lane_polygon, roadblocks
 
 # nuplan-devkit's default map version: the name of the json at the maps root.
 MAP_VERSION = "nuplan-maps-v1.0"
@@ -243,6 +244,8 @@ def unsynced_sqlite() -> Iterator[None]:
 
     For files renamed into place once complete, where the syncs buy nothing.
     """
+    # GDAL (pyogrio) only where a GeoPackage is read or written: ~0.3 s of import (python
+    # -X importtime, load ~7) that interop.navsim_logs and `python -m interop` otherwise pay.
     import pyogrio
 
     previous = pyogrio.get_gdal_config_option("OGR_SQLITE_SYNCHRONOUS")
@@ -270,7 +273,7 @@ class _Layer:
         self.geometries.append(geometry)
 
     def write(self, path: pathlib.Path, crs: str) -> None:
-        from pyogrio.raw import write
+        from pyogrio.raw import write  # GDAL: see unsynced_sqlite
 
         fields, names, masks = [], [], []
         for key, column in self.columns.items():
@@ -576,8 +579,6 @@ def write_gpkg(
     temporary = path.with_suffix(".tmp.gpkg")
     if temporary.exists():
         temporary.unlink()
-    from tqdm import tqdm
-
     with unsynced_sqlite():
         for layer in tqdm(
             layers.values(), desc=f"write {map_name}", unit="layer", disable=not progress
@@ -611,7 +612,7 @@ def write_gpkg(
 
 def _read_layer(path: pathlib.Path, name: str, available: set[str], required: bool = True):
     """(crs, geometries (shapely array or None), {column: array}, fids) of one layer."""
-    from pyogrio.raw import read
+    from pyogrio.raw import read  # GDAL: see unsynced_sqlite
 
     if name not in available:
         if required:
@@ -657,7 +658,7 @@ def read_roadmap(
     GpkgLayoutError (one line) for a wrong layout, a missing layer or a geographic or
     inconsistent CRS.
     """
-    import pyogrio
+    import pyogrio  # GDAL: see unsynced_sqlite
 
     if ids not in ("auto", "nuplan", "source"):
         raise ValueError(f"ids must be 'auto', 'nuplan' or 'source', got {ids!r}")
@@ -960,16 +961,9 @@ def read_roadmap(
         if polygon is not None and not polygon.is_empty:
             lane_polygons[lane] = shapely.transform(polygon, lambda xy: xy + offset)
         else:
-            line = graph.centerline(lane)
-            if len(line) < 2:
-                line = np.vstack([line, line + 1e-3])
-            lane_polygons[lane] = shapely.buffer(
-                shapely.LineString(line), float(graph.width[lane]) / 2.0, cap_style="flat"
-            )
+            lane_polygons[lane] = lane_polygon(graph, lane)
 
-    roadblock_ids = sorted(set(graph.edge_ids.tolist()))
-    block_index = {r: i for i, r in enumerate(roadblock_ids)}
-    lane_roadblock = np.array([block_index[str(e)] for e in graph.edge_ids], dtype=np.int64)
+    roadblock_ids, lane_roadblock = roadblocks(graph)
     layer_polygon = {}
     if mode == "nuplan":
         layer_polygon.update(

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from folders import read_array_folder, write_array_folder, writer_lock
+from folders import MANIFEST, manifest_sha256, read_array_folder, write_array_folder, writer_lock
 from train.planners.vocabulary import vocabulary_digest
 
 FORMAT = "prioreye-vocabulary-targets"
@@ -57,6 +57,8 @@ def score_vocabulary(scene: Any, prepared: Any, vocabulary: np.ndarray) -> np.nd
     frame) as a plan on one token (`eval.scoring.Scene` and its `prepare_token`); NaN rows
     where the scorer could not score an entry. The single place that scores many plans of
     one token, through the scorer's batched path (one simulation loop for all entries)."""
+    # The scorer only where targets are computed: eval.scoring (scipy) adds ~18-30 s to the
+    # import of train.planners.gtrs, and so of train (python -X importtime, load ~7).
     from eval.scoring import score_tokens
 
     count = len(vocabulary)
@@ -80,7 +82,7 @@ def score_tokens_of(
     """(scores float32 [n, V, M], valid bool [n]) of tokens `indices` of an open split: a
     token whose scene or reference cannot be built, or with an entry the scorer rejects, is
     invalid (scores 0)."""
-    from eval import adapter
+    from eval import adapter  # the scorer and its adapter: see score_vocabulary
     from eval.scoring import prepare_token
 
     scores = np.zeros((len(indices), len(vocabulary), len(METRICS)), dtype=np.float32)
@@ -100,8 +102,7 @@ def score_tokens_of(
 def cache_key(split_dir: str | os.PathLike, vocabulary: np.ndarray) -> str:
     """What the targets depend on: the split's manifest (every file's sha256), the
     vocabulary's values, the scorer's constants and this format's version."""
-    from eval.scoring import ScoringConfig
-    from folders import manifest_sha256
+    from eval.scoring import ScoringConfig  # the scorer: see score_vocabulary
 
     digest = hashlib.sha256(str(manifest_sha256(split_dir)).encode())
     digest.update(vocabulary_digest(vocabulary).encode())
@@ -127,10 +128,18 @@ def load_or_compute(
     chunk (`partial_folder`)."""
     vocabulary = np.asarray(vocabulary, np.float32)
     folder = pathlib.Path(cache_root) / f"vocabulary_targets_{cache_key(split_dir, vocabulary)}"
-    if not (folder / "manifest.json").is_file():
+    if not (folder / MANIFEST).is_file():
         with writer_lock(folder):
             _compute_into(folder, split, vocabulary, progress, split_dir, chunk_tokens)
-    manifest, arrays = read_array_folder(folder, kind=FORMAT, verify=verify)
+    manifest, arrays = read_array_folder(
+        folder,
+        kind=FORMAT,
+        version=FORMAT_VERSION,
+        verify="full" if verify else "size",
+        what="vocabulary target cache",
+        remedy="delete the folder to recompute it",
+        required=("scores", "valid"),
+    )
     tokens = len(split.arrays["ego_pose"])
     expected = (tokens, len(vocabulary), len(METRICS))
     if tuple(arrays["scores"].shape) != expected:
@@ -160,8 +169,6 @@ def _compute_into(
 ) -> None:
     """Score every token in chunks (`partial_folder`, so a killed computation resumes),
     then write the folder."""
-    from folders import manifest_sha256
-
     tokens = len(split.arrays["ego_pose"])
     partial = partial_folder(folder, chunk_tokens)
     partial.mkdir(parents=True, exist_ok=True)
