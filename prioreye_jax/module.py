@@ -111,6 +111,32 @@ def _normal(key: Array, shape: tuple[int, ...]) -> Array:
     return np.float32(math.sqrt(2.0)) * jax.lax.erf_inv(u)
 
 
+KEEP_MASK_MAX_BITS = 16  # random bits per dropout draw when 1 - p is no dyadic fraction
+
+
+def _keep_mask(key: Array, shape: tuple[int, ...], drop: float) -> Array:
+    """Dropout keep-mask, bool `shape`, each entry True with probability 1 - `drop`.
+
+    Each draw takes `bits` random bits, the fewest for which (1 - drop) * 2**bits is a
+    whole number (one bit at the default drop 0.5, so one word gives 32 draws), at most 16
+    (the keep probability is then 1 - drop rounded to a multiple of 2**-16). The words come
+    from `jax.random.bits`: XLA:CPU's Philox generator (`_random_bits`) took ~7 ms for the
+    [32, 8, 65, 36] mask of a demo train step whatever the word count, threefry 0.3 ms.
+    """
+    keep = 1.0 - drop
+    bits = next(
+        (b for b in range(1, KEEP_MASK_MAX_BITS) if (keep * 2**b).is_integer()),
+        KEEP_MASK_MAX_BITS,
+    )
+    threshold = round(keep * 2**bits)
+    per_word = 32 // bits
+    count = math.prod(shape)
+    words = jax.random.bits(key, (-(-count // per_word),), jnp.uint32)
+    shifts = jnp.arange(per_word, dtype=jnp.uint32) * np.uint32(bits)
+    fields = (words[:, None] >> shifts[None, :]) & np.uint32(2**bits - 1)
+    return (fields.reshape(-1)[:count] < np.uint32(threshold)).reshape(shape)
+
+
 def _uniform_blocks(key: Array, blocks: list[tuple[tuple[int, ...], float]]) -> list[Array]:
     """U(-bound, bound) arrays for `(shape, bound)` blocks from one random draw.
 
@@ -357,8 +383,14 @@ def usable_priors(priors: Array, anchors: Array, config: Config) -> Array:
         `zero_invalid_priors` says, so a huge or non-finite value never reaches phi's
         BatchNorm statistics or the attention scores.
     """
-    bounded = jnp.all(jnp.abs(priors) <= config.max_prior_value, axis=-1)  # False for NaN
+    # One max |v| per slot serves this and `valid_priors`' all-zero test (XLA computes it once).
+    bounded = _largest_magnitude(priors) <= config.max_prior_value  # False for NaN
     return bounded & jnp.all(jnp.isfinite(anchors), axis=-1)
+
+
+def _largest_magnitude(priors: Array) -> Array:
+    """max |v| over the last axis, `[N, Dm] -> [N]`; NaN if the slot holds a NaN."""
+    return jnp.max(jnp.abs(priors), axis=-1)
 
 
 def valid_priors(priors: Array, anchors: Array, mask: Array | None, config: Config) -> Array:
@@ -370,7 +402,7 @@ def valid_priors(priors: Array, anchors: Array, mask: Array | None, config: Conf
         `[N]` bool: caller mask AND embedding not all zeros AND ||x|| <= max_prior_distance
         AND the slot usable (`usable_priors`: finite, |v| <= max_prior_value).
     """
-    nonzero = jnp.sum(jnp.abs(priors), axis=-1) != 0
+    nonzero = _largest_magnitude(priors) != 0  # True for NaN (then not usable)
     near = jnp.sum(anchors * anchors, axis=-1) <= config.max_prior_distance**2
     valid = usable_priors(priors, anchors, config) & nonzero & near
     return valid if mask is None else valid & mask
@@ -401,7 +433,7 @@ def _attention(
     weights: Tree,
     config: Config,
     keep: Array | None,
-) -> tuple[Array, Array]:
+) -> tuple[Array, Array, Array]:
     """torch `nn.MultiheadAttention(q, M, M)` with key padding and attention dropout.
 
     Args:
@@ -410,31 +442,67 @@ def _attention(
         keep: dropout keep-mask `[H, Q, T]` bool (training), or None for no dropout.
     Returns:
         (attended `[Q, D]`, exactly zero for a query with no valid key;
-         head-averaged attention weights before dropout `[Q, T]`).
+         attention mass on the persistent slots and on the other slots, `[H, Q]` each,
+         before dropout).
     """
     dim, heads, head_dim = config.dim, config.num_heads, config.head_dim
     count, slots = queries.shape[0], key_values.shape[0]
-    q = _linear(queries, weights["query"]) * (1.0 / math.sqrt(head_dim))
-    # Heads-major layouts so that both products are plain batched matmuls.
-    q = q.reshape(count, heads, head_dim).transpose(1, 0, 2)  # [H, Q, hd]
-    k = key_values[:, :dim].reshape(slots, heads, head_dim).transpose(1, 2, 0)  # [H, hd, T]
-    v = key_values[:, dim:].reshape(slots, heads, head_dim).transpose(1, 0, 2)  # [H, T, hd]
-    scores = jnp.matmul(q, k)  # [H, Q, T]
-    scores = jnp.where(valid[None, None, :], scores, -jnp.inf)
-    # Softmax that gives all-zero weights (not NaN) when every key is invalid.
+    scale = 1.0 / math.sqrt(head_dim)
+    # Invalid keys as an additive -inf (exactly the -inf of a select): no select pass over
+    # the scores forward, none in the backward pass.
+    padding = jnp.where(valid, 0.0, -jnp.inf).astype(jnp.float32)  # [T]
+    keys = key_values[:, :dim].reshape(slots, heads, head_dim)  # [T, H, hd]
+    values = key_values[:, dim:].reshape(slots, heads, head_dim)
+    folded = count > heads * slots
+    if folded:
+        # Many queries, few keys (GTRS-Dense: Q = 1025, H x T = 288): fold the query
+        # projection into the keys and the output projection into the values, so that
+        # both products are single [Q, D] x [D, H*T] / [Q, H*T] x [H*T, D] matmuls in the
+        # queries' own layout (no per-head products of width hd, no [H, Q, hd]
+        # transposes), for the same multiply-adds.
+        query = weights["query"]
+        kernel = query["kernel"].reshape(dim, heads, head_dim) * scale
+        folded_keys = jnp.einsum("dhe,the->dht", kernel, keys).reshape(dim, heads * slots)
+        bias = jnp.einsum("he,the->ht", query["bias"].reshape(heads, head_dim) * scale, keys)
+        bias = (bias + padding[None, :]).reshape(heads * slots)
+        scores = (queries @ folded_keys + bias[None, :]).reshape(count, heads, slots)
+        if keep is not None:
+            keep = keep.transpose(1, 0, 2)  # [Q, H, T]
+    else:
+        # Heads-major layouts so that both products are plain batched matmuls.
+        q = _linear(queries, weights["query"]) * scale
+        q = q.reshape(count, heads, head_dim).transpose(1, 0, 2)  # [H, Q, hd]
+        scores = jnp.matmul(q, keys.transpose(1, 2, 0)) + padding[None, None, :]  # [H, Q, T]
+    # Softmax that gives all-zero weights (not NaN) when every key is invalid. The aux
+    # masses are read from the sums: no pass writes head-averaged weights.
     top = jax.lax.stop_gradient(jnp.max(scores, axis=-1, keepdims=True))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
     expd = jnp.exp(scores - top)
     total = jnp.sum(expd, axis=-1, keepdims=True)
-    probs = expd / jnp.where(total > 0, total, 1.0)  # [H, Q, T]
-    mixed = probs
+    normaliser = 1.0 / jnp.where(total > 0, total, 1.0)  # [H, Q, 1] (folded: [Q, H, 1])
+    mixed, factor = expd, normaliser
     if keep is not None:
-        mixed = jnp.where(keep, probs * (1.0 / (1.0 - config.attention_dropout)), 0.0)
-    out = jnp.matmul(mixed, v).transpose(1, 0, 2).reshape(count, dim)
-    out = _linear(out, weights["out"])
+        mixed = jnp.where(keep, expd, 0.0)
+        factor = normaliser * (1.0 / (1.0 - config.attention_dropout))
+    if folded:
+        out_kernel = weights["out"]["kernel"].reshape(heads, head_dim, dim)
+        folded_values = jnp.einsum("the,hed->htd", values, out_kernel)
+        weighted = (mixed * factor).reshape(count, heads * slots)
+        out = weighted @ folded_values.reshape(heads * slots, dim) + weights["out"]["bias"][None]
+    else:
+        # The normalisation scales the [H, Q, hd] product, not the [H, Q, T] weights.
+        out = jnp.matmul(mixed, values.transpose(1, 0, 2)) * factor
+        out = _linear(out.transpose(1, 0, 2).reshape(count, dim), weights["out"])
     if not config.use_persistent:
         out = jnp.where(jnp.any(valid), out, 0.0)
-    return out, jnp.mean(probs, axis=0)
+    # Both masses from one product with 0/1 slot indicators (one pass over the weights, no
+    # sliced copies); a context of invalid slots gets exactly zero mass.
+    is_persistent = np.arange(slots) < config.memory_slots
+    indicators = jnp.asarray(np.stack([is_persistent, ~is_persistent], axis=1), jnp.float32)
+    masses = (expd @ indicators) * normaliser  # [H, Q, 2] (folded: [Q, H, 2])
+    if folded:
+        masses = masses.transpose(1, 0, 2)
+    return out, masses[..., 0], masses[..., 1]
 
 
 def _gate(state_tokens: Array, attended: Array, weights: Tree, config: Config) -> Array:
@@ -498,7 +566,7 @@ def _forward_one(
         memory_valid.append(valid)
 
     queries = _layer_norm(tokens, weights["q_norm"]) if official else tokens
-    attended, probs = _attention(
+    attended, persistent_mass, context_mass = _attention(
         queries,
         jnp.concatenate(key_values, axis=0),
         jnp.concatenate(memory_valid, axis=0),
@@ -514,10 +582,9 @@ def _forward_one(
     if official:
         out = _layer_norm(out, weights["fusion_norm"])
 
-    slots = config.memory_slots
     aux = {
-        "attention_persistent": jnp.mean(jnp.sum(probs[:, :slots], axis=-1)),
-        "attention_context": jnp.mean(jnp.sum(probs[:, slots:], axis=-1)),
+        "attention_persistent": jnp.mean(persistent_mass),
+        "attention_context": jnp.mean(context_mass),
         "gate_mean": jnp.mean(gate),
         "memory_norm": jnp.mean(_safe_norm(contribution)),
         "valid_priors": jnp.sum(valid.astype(jnp.int32)),
@@ -665,7 +732,7 @@ def _apply_compiled(
         # One draw for the whole batch: [B?, H, Q, T] keep-mask of the attention weights.
         slots = config.memory_slots + (V.shape[-2] if config.use_context else 0)
         shape = S.shape[:-1][:-1] + (config.num_heads, S.shape[-2], slots)
-        keep = _uniform01(rng, shape) < 1.0 - config.attention_dropout
+        keep = _keep_mask(rng, shape, config.attention_dropout)
     if not batched:
         out, state, aux = _forward_one(
             weights, state, S, V, X, mask, keep, config=config, train=train, axis_name=None
