@@ -4,9 +4,11 @@
 Builds a small real dataset in a temporary folder (netgenerate grid, SUMO traffic, bank
 with 768-d embeddings), then times, for the baseline and +PriorEye at the chosen size:
 compile time of the train step, median step time after compilation, samples per second,
-and the CPU time of building one batch (memmap reads + numpy retrieval). Ratios are
-measured in the same run; the summary line gives the module's training overhead and
-whether the input pipeline keeps up with the step.
+and the CPU time of building one batch (memmap reads + numpy retrieval). The timed steps
+of the configs alternate, one step each per round, so that load on a shared machine falls
+on all of them alike; the summary line gives the module's training overhead (median of
+the per-round CPU-time ratios, against its target) and whether the input pipeline keeps
+up with the step.
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ import time
 
 import jax
 import numpy as np
+
+# Target for the +PriorEye step's CPU time over the baseline's, demo size.
+TARGET_OVERHEAD = 1.1
 
 
 def _matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
@@ -65,7 +70,7 @@ def _synthetic_vocabulary(built, tokens: int):
     return with_vocabulary(built, vocabulary), targets
 
 
-def _time_config(
+def _prepare_config(
     path: str,
     size: str,
     steps: int,
@@ -73,7 +78,8 @@ def _time_config(
     bank_dir,
     fast_compile: bool,
     overrides: list[str] = (),
-) -> dict[str, float]:
+) -> dict:
+    """Build, compile and warm up one config's train step; time building its batches."""
     from scenes.dataset import open_split
     from train import parallel
     from train.config import load_file, override
@@ -114,25 +120,35 @@ def _time_config(
     compile_s = time.perf_counter() - start
     state, metrics = compiled(state, first)
     jax.block_until_ready(metrics)
-    step_times, cpu_times = [], []
-    for step in range(1, steps + 1):
-        device_batch = parallel.shard_batch(batch(step), built.mesh)
-        start, cpu_start = time.perf_counter(), time.process_time()
-        state, metrics = compiled(state, device_batch)
-        jax.block_until_ready(metrics)
-        step_times.append(time.perf_counter() - start)
-        cpu_times.append(time.process_time() - cpu_start)
-    step_s = statistics.median(step_times)
     return {
+        "compiled": compiled,
+        "state": state,
+        "batches": [parallel.shard_batch(batch(step), built.mesh) for step in range(1, steps + 1)],
         "batch": size_b,
         "compile_s": compile_s,
-        "step_ms": 1e3 * step_s,
-        "p90_ms": 1e3 * float(np.percentile(step_times, 90)),
-        "cpu_ms": 1e3 * statistics.median(cpu_times),
-        "samples_per_s": size_b / step_s,
         "batch_build_ms": 1e3 * statistics.median(build_times),
         "params": sum(x.size for x in jax.tree.leaves(state.params)),
+        "step_times": [],
+        "cpu_times": [],
     }
+
+
+def _time_interleaved(prepared: dict[tuple[str, str], dict], steps: int) -> None:
+    """Time `steps` train steps of every prepared config in turn (one step each per round),
+    so that load on a shared machine falls on all of them alike."""
+    for step in range(steps):
+        for run in prepared.values():
+            start, cpu_start = time.perf_counter(), time.process_time()
+            run["state"], metrics = run["compiled"](run["state"], run["batches"][step])
+            jax.block_until_ready(metrics)
+            run["step_times"].append(time.perf_counter() - start)
+            run["cpu_times"].append(time.process_time() - cpu_start)
+    for run in prepared.values():
+        step_s = statistics.median(run["step_times"])
+        run["step_ms"] = 1e3 * step_s
+        run["p90_ms"] = 1e3 * float(np.percentile(run["step_times"], 90))
+        run["cpu_ms"] = 1e3 * statistics.median(run["cpu_times"])
+        run["samples_per_s"] = run["batch"] / step_s
 
 
 def main() -> None:
@@ -160,7 +176,7 @@ def main() -> None:
         split_dir, bank_dir = _data(pathlib.Path(folder), args.tokens)
         gflops = _matmul_gflops()
         rows = {
-            (name, label): _time_config(
+            (name, label): _prepare_config(
                 str(root / f"train/configs/{name}.py"),
                 args.size,
                 args.steps,
@@ -172,6 +188,7 @@ def main() -> None:
             for label, overrides in variants
             for name in ("baseline", "prioreye")
         }
+        _time_interleaved(rows, args.steps)
     print(
         f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"jax {jax.__version__}, devices {jax.device_count()}, "
@@ -198,11 +215,17 @@ def main() -> None:
         print(f"variant {label}: baseline step CPU time {ratio:.2f}x the config's")
     base, prior = rows[("baseline", "")], rows[("prioreye", "")]
     overhead = prior["step_ms"] / base["step_ms"]
+    # Steps alternate between the configs, so each pair of neighbours saw the same load.
+    cpu_overhead = statistics.median(
+        p / b for p, b in zip(prior["cpu_times"], base["cpu_times"], strict=True)
+    )
     feed = prior["batch_build_ms"] / prior["step_ms"]
+    verdict = "met" if cpu_overhead <= TARGET_OVERHEAD else "MISSED"
     print(
         f"summary: size {args.size}, fast_compile={args.fast_compile}: +PriorEye "
-        f"step {overhead:.2f}x the baseline's; a batch (with retrieval) takes {feed:.2f}x a step "
-        f"({'keeps up with one prefetch thread' if feed < 1 else 'is the bottleneck'})"
+        f"step {cpu_overhead:.2f}x the baseline's in CPU time (target <= {TARGET_OVERHEAD:g}x: "
+        f"{verdict}), {overhead:.2f}x in wall time; a batch (with retrieval) takes {feed:.2f}x a "
+        f"step ({'keeps up with one prefetch thread' if feed < 1 else 'is the bottleneck'})"
     )
 
 
