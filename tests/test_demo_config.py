@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from eval import conditions, demo, report
+from eval import conditions, demo, headroom, report
 from eval.demo_config import ABLATION_ROWS, SIZES, get_config
 from eval.report import Evaluation, StageSummary
 from train import configs
@@ -40,6 +40,33 @@ def test_sizes_name_existing_configs_and_full_has_three_seeds():
         get_config("huge")
     with pytest.raises(ValueError, match="no split"):
         get_config("demo").split("nope")
+
+
+def test_select_keeps_the_references_and_refuses_what_the_size_lacks():
+    full = get_config("full")
+    table1 = full.select(models=["blind", "oracle"], seeds=[0, 1], steps=3000)
+    assert [m.config for m in table1.models] == ["baseline", "prioreye", "blind", "oracle"]
+    assert (table1.seeds, table1.train_steps, table1.splits) == ((0, 1), 3000, full.splits)
+    # The plan asks only for the chosen models, and still every table's reference.
+    labels = {label for label, _, _ in demo.evaluation_plan(table1)}
+    assert labels == {m.label for m in table1.models}
+    assert full.select() == full
+    with pytest.raises(ValueError, match="size 'demo' has no model 'oracle'; choose from"):
+        get_config("demo").select(models=["oracle"])
+    with pytest.raises(ValueError, match="distinct non-negative"):
+        full.select(seeds=[1, 1])
+    with pytest.raises(ValueError, match="positive"):
+        full.select(steps=0)
+    assert demo.main(["--seeds", "x"]) == 2 and demo.main(["--models", "nope"]) == 2
+    # Without ablations there is no Table 5 (rather than an empty one).
+    records = [
+        _record(label, split, condition.name, seed, 0.5)
+        for label, split, chosen in demo.evaluation_plan(table1)
+        for seed in table1.seeds
+        for condition in chosen
+    ]
+    names = {t.name for t in demo.make_tables(table1, records)}
+    assert "table1_test" in names and not any(n.startswith("table5") for n in names)
 
 
 def test_configs_carry_their_table_labels():
@@ -86,7 +113,20 @@ def test_plan_feeds_every_table(size):
     for split in ("test", "navhard"):
         for which in (report.PDM_CLOSED, report.HUMAN_LOG):
             records.append(_record(which, split, "nominal", 0, 0.9))
+    # The headroom analysis's variants of Table 1's LTF-family rows on test.
+    headroom_labels = [m.label for m in demo.HEADROOM_MODELS if m in config.models]
+    for label in headroom_labels:
+        for seed in config.seeds:
+            for k, variant in enumerate(headroom.VARIANTS[1:]):
+                name = headroom.condition_name(variant)
+                records.append(_record(label, "test", name, seed, 0.6 + 0.1 * k))
     tables = {t.name: t for t in demo.make_tables(config, records)}
+    rows = tables.pop("headroom_test").rows
+    assert [(r[0], r[1]) for r in rows] == [
+        (label, v) for label in headroom_labels for v in headroom.VARIANTS
+    ]
+    gaps = tables.pop("headroom_test_paired").rows
+    assert [r[1].interval.estimate for r in gaps[:3]] == pytest.approx([0.1, 0.2, 0.3])
     assert set(tables) == {
         "table1_test",
         "table1_navhard",
