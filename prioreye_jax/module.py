@@ -575,7 +575,10 @@ def _forward_one(
         keep,
     )
     if official:
-        attended = _layer_norm(attended, weights["m_norm"])
+        # The barrier keeps XLA:CPU from fusing LN_m into the output projection's matmul:
+        # that fused kernel took longer than the matmul and a separate LayerNorm together
+        # (batch 64: ~5% of the module).
+        attended = _layer_norm(jax.lax.optimization_barrier(attended), weights["m_norm"])
     gate = _gate(queries, attended, weights["gate"], config)
     contribution = gate * attended
     out = tokens + contribution
