@@ -112,6 +112,10 @@ class EgoAreas:
     centre_in_intersection: np.ndarray
     rear_axle_in_intersection: np.ndarray
 
+    def rows(self, index: slice | np.ndarray) -> EgoAreas:
+        """The areas of the rows selected by ``index``."""
+        return EgoAreas(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
 
 # Point index of the rear axle in the map-area tests (after the 4 corners and the centre).
 REAR_AXLE = CENTER + 1
@@ -157,26 +161,14 @@ def ego_areas(states: np.ndarray, coords: np.ndarray, context: MapContext) -> Eg
     # Only the tests a flag below reads: corners against every polygon, the centre against
     # on-route lanes and intersections, the rear axle against intersections; and only
     # points inside the polygon's bounds (a point outside them is never strictly inside).
-    pair_bounds = bounds[pair_polygon]
-    corner_xy = corners[pair_box]  # (pairs, 4, 2)
-    pair, corner = np.nonzero(_in_bounds(corner_xy, pair_bounds[:, None]))
-    box_parts, which_parts, polygon_parts = [pair_box[pair]], [corner], [pair_polygon[pair]]
-    xy_parts = [corner_xy[pair, corner]]
-    for which_point, points, wanted in (
-        (CENTER, coords[:, :, CENTER].reshape(-1, 2), context.on_route | context.is_intersection),
-        (REAR_AXLE, states[:, :, :2].reshape(-1, 2), context.is_intersection),
-    ):
-        chosen = np.flatnonzero(wanted[pair_polygon])
-        xy = points[pair_box[chosen]]
-        keep = _in_bounds(xy, pair_bounds[chosen])
-        chosen, xy = chosen[keep], xy[keep]
-        box_parts.append(pair_box[chosen])
-        which_parts.append(np.full(len(chosen), which_point))
-        polygon_parts.append(pair_polygon[chosen])
-        xy_parts.append(xy)
-    box_index, which, polygon_index, xy = (
-        np.concatenate(parts) for parts in (box_parts, which_parts, polygon_parts, xy_parts)
-    )
+    points = np.concatenate([coords[:, :, :5], states[:, :, None, :2]], axis=2).reshape(-1, 6, 2)
+    wanted = np.ones((len(near), 6), dtype=bool)
+    wanted[:, CENTER] = (context.on_route | context.is_intersection)[near]
+    wanted[:, REAR_AXLE] = context.is_intersection[near]
+    pair_xy = points[pair_box]  # (pairs, 6, 2)
+    tested = wanted[pair_near] & _in_bounds(pair_xy, near_bounds[pair_near][:, None])
+    pair, which = np.nonzero(tested)
+    box_index, polygon_index, xy = pair_box[pair], pair_polygon[pair], pair_xy[pair, which]
     inside = shapely.contains_xy(context.polygons[polygon_index], xy[:, 0], xy[:, 1])
     box_index, which, polygon_index = box_index[inside], which[inside], polygon_index[inside]
     num_polygons = len(context.is_lane)
@@ -256,7 +248,11 @@ def no_at_fault_collision(
     )
     if len(rows) == 0:
         return scores
-    # Type every contact at once (nuplan collision_utils order), then walk them in order.
+    # Walking the contacts in time order, an object's first contact decides: not at fault
+    # -> ignored afterwards; at fault -> its cost (the same for all its later contacts).
+    # So only the first contacts are typed (nuplan collision_utils order), all at once.
+    first = _first_contacts(rows, objects, len(tracks.ids))
+    rows, times, objects = rows[first], times[first], objects[first]
     ego = states[rows, times]
     speed = np.hypot(ego[:, State.VX], ego[:, State.VY])
     track_stopped = tracks.is_static[objects] | (
@@ -282,11 +278,7 @@ def no_at_fault_collision(
     value = np.where(
         tracks.is_agent[objects], config.agent_collision_score, config.static_collision_score
     )
-    # Walking the contacts in time order, an object's first contact decides: not at fault
-    # -> ignored afterwards; at fault -> its cost (the same for all its later contacts).
-    first = _first_contacts(rows, objects, len(tracks.ids))
-    decisive = first[at_fault[first]]
-    np.minimum.at(scores, rows[decisive], value[decisive])
+    np.minimum.at(scores, rows[at_fault], value[at_fault])
     return scores
 
 
@@ -394,6 +386,12 @@ def time_to_collision(
         object_valid.reshape(len(tracks.ids), -1),
     )
     time, which = np.divmod(flat, num_offsets)
+    # In time order, contacts while the ego is (nearly) stopped are skipped; an object's
+    # first other contact decides: a violation scores 0, otherwise it is ignored afterwards.
+    # So only those first contacts are judged.
+    moving = np.flatnonzero(speeds[rows, time] >= config.ttc_stopped_speed_threshold)
+    first = moving[_first_contacts(rows[moving], objects[moving], len(tracks.ids))]
+    rows, time, which, objects = rows[first], time[first], which[first], objects[first]
     angle = bearing(states[rows, time], tracks.pose[objects, time + offsets[which], :2])
     risky_area = (
         areas.multiple_lanes[rows, time]
@@ -403,12 +401,53 @@ def time_to_collision(
     violation = (angle < np.deg2rad(config.agent_ahead_angle_deg)) | (
         risky_area & ~(angle > np.deg2rad(config.agent_behind_angle_deg))
     )
-    # In time order, contacts while the ego is (nearly) stopped are skipped; an object's
-    # first other contact decides: a violation scores 0, otherwise it is ignored afterwards.
-    moving = np.flatnonzero(speeds[rows, time] >= config.ttc_stopped_speed_threshold)
-    first = moving[_first_contacts(rows[moving], objects[moving], len(tracks.ids))]
-    scores[rows[first[violation[first]]]] = 0.0
+    scores[rows[violation]] = 0.0
     return scores
+
+
+# Point-segment pairs up to which LK's distances are computed in numpy (GEOS beyond).
+NUMPY_DISTANCE_PAIRS = 200_000
+
+
+def farther_than(centerline: shapely.LineString, points: np.ndarray, limit: float) -> np.ndarray:
+    """Whether each point (..., 2) lies more than ``limit`` [m] from ``centerline``: bool
+    (...), the answer of ``shapely.distance(centerline, point) > limit``.
+
+    Only the stretch of the line from its first to its last segment within ``limit + 1``
+    m of the points' bounding box can hold the nearest segment of a point within the
+    limit, and GEOS takes the minimum over segments, so that stretch gives the same
+    answers. Distances to it are computed in numpy; the few points within a rounding
+    tolerance (1e-6 m) of the limit are decided by GEOS on the stretch.
+    """
+    shape = points.shape[:-1]
+    flat = points.reshape(-1, 2)
+    vertices = shapely.get_coordinates(centerline)
+    margin = limit + 1.0
+    low, high = flat.min(axis=0) - margin, flat.max(axis=0) + margin
+    start, end = vertices[:-1], vertices[1:]
+    near = np.flatnonzero(
+        (np.maximum(start, end) >= low).all(axis=1) & (np.minimum(start, end) <= high).all(axis=1)
+    )
+    if len(near) == 0:
+        return np.ones(shape, dtype=bool)
+    first, last = near[0], near[-1] + 1
+    line = centerline
+    if first > 0 or last < len(start):
+        line = shapely.LineString(vertices[first : last + 1])
+    if len(flat) * (last - first) > NUMPY_DISTANCE_PAIRS:
+        return (shapely.distance(line, shapely.points(flat)) > limit).reshape(shape)
+    origin, segment = start[first:last], end[first:last] - start[first:last]  # (S, 2)
+    length2 = np.sum(segment**2, axis=-1)
+    relative = flat[:, None, :] - origin[None]  # (N, S, 2)
+    along = np.sum(relative * segment, axis=-1) / np.where(length2 > 0, length2, 1.0)
+    offset = relative - np.clip(along, 0.0, 1.0)[..., None] * segment
+    distance = np.sqrt(np.sum(offset**2, axis=-1).min(axis=1))
+    beyond = distance > limit
+    tolerance = 1e-6 + 1e-11 * float(np.abs(flat).max())
+    unsure = np.flatnonzero(np.abs(distance - limit) <= tolerance)
+    if len(unsure):
+        beyond[unsure] = shapely.distance(line, shapely.points(flat[unsure])) > limit
+    return beyond.reshape(shape)
 
 
 def lane_keeping(
@@ -419,9 +458,9 @@ def lane_keeping(
     Steps with the box centre inside an intersection are skipped without resetting
     the count.
     """
-    centre = coords[:, :, CENTER]
-    distance = shapely.distance(context.centerline, shapely.points(centre))
-    exceeds = distance > config.lane_keeping_deviation_limit
+    exceeds = farther_than(
+        context.centerline, coords[:, :, CENTER], config.lane_keeping_deviation_limit
+    )
     required = int(np.ceil(config.lane_keeping_horizon_window / config.dt - 1e-9))
     # Run length of off-centre steps: steps outside intersections count (exceeding) or
     # reset it (not exceeding); steps inside carry it unchanged.
@@ -455,6 +494,73 @@ class RowMetrics:
         return RowMetrics(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 
+@dataclass(frozen=True, eq=False)
+class RowGeometry:
+    """What the sub-metrics read of simulated states (B, T, 11) that depends on the map
+    alone, not on the objects, the lights or the history: the ego boxes, their map areas,
+    and DAC, DDC, raw progress and LK (each (B,)). Rows are independent, so the rows of
+    several evaluations can be computed in one call and selected afterwards."""
+
+    states: np.ndarray
+    coords: np.ndarray
+    areas: EgoAreas
+    dac: np.ndarray
+    ddc: np.ndarray
+    progress: np.ndarray
+    lk: np.ndarray
+
+    def rows(self, index: slice | np.ndarray) -> RowGeometry:
+        """The geometry of the rows selected by ``index``."""
+        return RowGeometry(
+            **{
+                f.name: getattr(self, f.name).rows(index)
+                if f.name == "areas"
+                else getattr(self, f.name)[index]
+                for f in fields(self)
+            }
+        )
+
+
+def stage_clock(timings: dict[str, float] | None) -> float:
+    """CPU seconds now when ``timings`` are collected, else 0 (the clock is not read)."""
+    return process_time() if timings is not None else 0.0
+
+
+def _ticker(timings: dict[str, float] | None, prefix: str):
+    def tick(name: str, start: float) -> float:
+        if timings is None:
+            return 0.0
+        now = process_time()
+        timings[prefix + name] = timings.get(prefix + name, 0.0) + now - start
+        return now
+
+    return tick
+
+
+def row_geometry(
+    states: np.ndarray,
+    context: MapContext,
+    config: ScoringConfig,
+    timings: dict[str, float] | None = None,
+    prefix: str = "",
+) -> RowGeometry:
+    """The map-only part of ``evaluate_rows`` for states (B, T, 11) (``timings`` as
+    there)."""
+    tick = _ticker(timings, prefix)
+    start = stage_clock(timings)
+    coords = ego_coords(states, config.vehicle)
+    areas = ego_areas(states, coords, context)
+    start = tick("map_areas", start)
+    dac = drivable_area_compliance(areas)
+    ddc = driving_direction_compliance(coords, areas, config)
+    start = tick("dac_ddc", start)
+    progress = raw_progress(coords, context)
+    start = tick("ep", start)
+    lk = lane_keeping(coords, context, areas, config)
+    tick("lk", start)
+    return RowGeometry(states, coords, areas, dac, ddc, progress, lk)
+
+
 def evaluate_rows(
     states: np.ndarray,
     context: MapContext,
@@ -465,38 +571,27 @@ def evaluate_rows(
     timings: dict[str, float] | None = None,
     prefix: str = "",
     with_history: np.ndarray | None = None,
+    geometry: RowGeometry | None = None,
 ) -> RowMetrics:
     """All per-row sub-metrics of simulated states (B, T, 11).
 
     ``tracks`` and ``red`` must cover the T steps; ``history`` (H, 11) are the logged
     states before t = 0 used by HC, for the rows where ``with_history`` (B,) bool is
-    True (None: all rows). ``timings`` (optional) accumulates seconds per stage under
-    ``prefix + stage``.
+    True (None: all rows). ``geometry``: ``row_geometry`` of these states when already
+    computed (None: computed here). ``timings`` (optional) accumulates seconds per stage
+    under ``prefix + stage``.
     """
-
-    def tick(name: str, start: float) -> float:
-        now = process_time()
-        if timings is not None:
-            timings[prefix + name] = timings.get(prefix + name, 0.0) + now - start
-        return now
-
-    start = process_time()
-    coords = ego_coords(states, config.vehicle)
-    areas = ego_areas(states, coords, context)
-    start = tick("map_areas", start)
+    if geometry is None:
+        geometry = row_geometry(states, context, config, timings, prefix)
+    tick = _ticker(timings, prefix)
+    coords, areas = geometry.coords, geometry.areas
+    start = stage_clock(timings)
     nc = no_at_fault_collision(states, coords, tracks, areas, config)
     start = tick("nc", start)
-    dac = drivable_area_compliance(areas)
-    ddc = driving_direction_compliance(coords, areas, config)
-    start = tick("dac_ddc", start)
     tlc = traffic_light_compliance(coords, context, red)
     start = tick("tlc", start)
-    progress = raw_progress(coords, context)
-    start = tick("ep", start)
     ttc = time_to_collision(states, coords, tracks, areas, config)
     start = tick("ttc", start)
-    lk = lane_keeping(coords, context, areas, config)
-    start = tick("lk", start)
     if with_history is None or history is None or with_history.all():
         hc = history_comfort(states, history, config)
     else:
@@ -504,7 +599,16 @@ def evaluate_rows(
         hc[with_history] = history_comfort(states[with_history], history, config)
         hc[~with_history] = history_comfort(states[~with_history], None, config)
     tick("hc", start)
-    return RowMetrics(nc=nc, dac=dac, ddc=ddc, tlc=tlc, progress=progress, ttc=ttc, lk=lk, hc=hc)
+    return RowMetrics(
+        nc=nc,
+        dac=geometry.dac,
+        ddc=geometry.ddc,
+        tlc=tlc,
+        progress=geometry.progress,
+        ttc=ttc,
+        lk=geometry.lk,
+        hc=hc,
+    )
 
 
 def ego_progress(progress: np.ndarray, multiplier: np.ndarray, config: ScoringConfig) -> np.ndarray:
@@ -523,6 +627,7 @@ def ego_progress(progress: np.ndarray, multiplier: np.ndarray, config: ScoringCo
 __all__ = [
     "EgoAreas",
     "MapContext",
+    "RowGeometry",
     "RowMetrics",
     "drivable_area_compliance",
     "driving_direction_compliance",
@@ -534,6 +639,7 @@ __all__ = [
     "prepare_map",
     "raw_progress",
     "red_light_states",
+    "row_geometry",
     "time_to_collision",
     "traffic_light_compliance",
 ]
