@@ -32,7 +32,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cluster import IN_PROCESS, WorkerOptions, add_worker_flags, options_from
-from eval import conditions, curves, headroom, report, report_files
+from eval import conditions, curves, headroom, plots, report, report_files, runner
 from eval.cache import REFERENCE, EvaluationCache
 from eval.demo_config import (
     BASELINE,
@@ -46,11 +46,17 @@ from eval.demo_config import (
     DemoConfig,
     get_config,
 )
+from eval.filters import filter_split
+from eval.metric_cache import build_metric_cache
 from eval.report import HUMAN_LOG, PDM_CLOSED, Evaluation
 from folders import MANIFEST
 from memory_bank.bank import is_bank_folder
-from scenes.split import split_key
+from roads.networks import resolve_network
+from scenes.generate import SplitConfig, generate_splits
+from scenes.split import open_split, split_key
+from scenes.street_view import build_bank as build_street_view_bank
 from train import workdir as train_workdir
+from train.config import load_file, override
 from train.configs import config_path
 
 SENSOR = tuple(conditions.Condition(sensor=k) for k in conditions.SENSOR_CORRUPTIONS)
@@ -75,8 +81,6 @@ def build_bank(
     if is_bank_folder(bank):
         say(f"bank: cached in {bank}")
         return bank
-    from scenes.street_view import build_bank as build_street_view_bank
-
     build_street_view_bank(config.network, bank, progress=not quiet, workers=workers)
     return bank
 
@@ -98,10 +102,6 @@ def build_splits(
     `splits/<name>` (cached by the source's manifest and the filter). `workers`: the
     splits are generated as tasks on Ray workers (each split one SUMO simulation: one
     task; the same bytes as here) and their metric caches prepared in tiles."""
-    from eval.filters import filter_split
-    from scenes.generate import SplitConfig, generate_splits
-    from scenes.split import open_split
-
     splits_dir = data_dir / "splits"
     generated = {
         plan.name: splits_dir / plan.name
@@ -147,8 +147,6 @@ def build_splits(
         if plan.name in SCORED_SPLITS:
             # PDM-Closed and the human log once per token, read by every training run's
             # val EPDMS and by the evaluation (`eval.metric_cache`; kept while current).
-            from eval.metric_cache import build_metric_cache
-
             cache = build_metric_cache(target, progress=not quiet, workers=workers)
             say(f"split {plan.name}: metric cache in {cache}")
     return out
@@ -170,7 +168,8 @@ def train_models(
     """Stage 3: train every model and seed (a finished run is skipped, a partial one
     resumes from its latest checkpoint). The scoring planners share one cache of their
     vocabulary's EPDMS targets, `runs_dir/vocabulary_targets`."""
-    from train.config import load_file, override
+    # JAX and the planners: train.trainer adds ~14 s to this module's import (python -X
+    # importtime, load ~6), which the cached stages, `--help` and the report do not need.
     from train.trainer import train_and_evaluate
 
     out = {}
@@ -240,8 +239,7 @@ def evaluate_models(
     and human-log rows on test and navhard. Each record (and, for nominal runs, the plans
     and per-token scores) is cached under `cache` with the keys of its split and model; a
     rerun only computes what is missing or was made from another split or checkpoint."""
-    from eval import runner
-    from train.predict import load_planner
+    from train.predict import load_planner  # JAX: ~11 s of import (as train.trainer above)
 
     split_keys = {name: split_key(path) for name, path in splits.items()}
     model_keys = {run: train_workdir.run_key(path) for run, path in workdirs.items()}
@@ -320,8 +318,6 @@ def headroom_records(
     """Stage 5: the nominal test plans of Table 1's LTF-family models rescored with the
     path on the logged route and at the human's pace (`eval.headroom`), cached beside the
     evaluations with the same keys."""
-    from eval import runner
-
     store = EvaluationCache(cache)
     split_dir = splits[HEADROOM_SPLIT]
     prefix = split_key(split_dir)
@@ -358,8 +354,6 @@ def distance_table(
 ) -> report.Table:
     """Table 1's paired differences on test within bins of the logged driver's 4 s
     distance against the raster's range (`eval.headroom.by_distance`)."""
-    from eval import runner
-
     blind = BLIND.label if BLIND in config.models else None
     split = runner.ScoredSplit.open(splits[HEADROOM_SPLIT], name=HEADROOM_SPLIT)
     contrasts = report.table1_contrasts(
@@ -452,9 +446,6 @@ def scene_figures(
 ) -> list[pathlib.Path]:
     """BEV figures of the best and worst navhard stage-1 scenes of LTF + PriorEye (first
     seed), with the baseline's, PriorEye's and the human plans."""
-    from eval import plots
-    from scenes.split import open_split
-
     seed, name = config.seeds[0], "navhard"
     store = EvaluationCache(cache)
     ours = store.plans_and_scores(PRIOREYE.label, seed, name)
@@ -487,9 +478,8 @@ def parser() -> argparse.ArgumentParser:
         default="demo",
         choices=SIZES,
         help="demo (default, <= 20 min), full (every Table 5 configuration, the "
-        "blind and oracle planners, 3 seeds, powered splits, ~2.6 h for the LTF "
-        "family) or paper "
-        "(the paper's scale, for a GPU)",
+        "blind and oracle planners, 3 seeds, 3000 steps, powered splits, ~3 h for the "
+        "LTF family) or paper (the paper's scale, for a GPU)",
     )
     p.add_argument(
         "--network",
@@ -540,8 +530,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     suffix = ""
     if args.network is not None:
-        from roads.networks import resolve_network
-
         try:
             name = resolve_network(args.network)[1]
         except ValueError as error:

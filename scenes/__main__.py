@@ -8,11 +8,14 @@ import pathlib
 import sys
 
 from cluster import add_worker_flags, options_from
+from memory_bank.bank import Imperfections
 from memory_bank.numbers import number_arg
 from roads.networks import resolve_network
 from scenes.generate import EGO_SAMPLING, SplitConfig, generate_splits
 from scenes.observation import ObservationConfig
 from scenes.split import open_split
+from scenes.statistics import split_statistics
+from scenes.street_view import build_bank
 
 
 def _per_split(flag: str, values: list, count: int) -> list:
@@ -72,9 +75,6 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _build_bank(args: argparse.Namespace) -> int:
-    from memory_bank.bank import Imperfections
-    from scenes.street_view import build_bank
-
     name = resolve_network(args.network)[1]
     build_bank(
         args.network,
@@ -101,8 +101,6 @@ def _build_bank(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from scenes.statistics import split_statistics
-
     split = open_split(args.directory, verify="full" if args.verify else "size")
     manifest = dict(split.manifest)
     for bulky in ("files", "source_index"):

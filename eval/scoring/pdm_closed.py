@@ -19,12 +19,13 @@ from scipy.spatial import cKDTree
 from eval.scoring.config import ScoringConfig
 from eval.scoring.geometry import (
     Tracks,
+    box_corners,
     constant_velocity_tracks,
     ego_coords,
     quads_intersect,
     subset_tracks,
 )
-from eval.scoring.metrics import MapContext, ego_progress, evaluate_rows
+from eval.scoring.metrics import MapContext, RowGeometry, ego_progress, evaluate_rows
 from eval.scoring.simulation import State, absolute_to_relative, simulate, wrap_angle
 
 # PDM-Closed's forecasts advance in 0.2 s samples (PDMObservation observation_sample_res 2).
@@ -172,8 +173,13 @@ def _leading_obstacles(
         lateral_gap = np.abs(d[None] - offsets[:, None, None]) - half_lat[None]
         on_path[:, :, near] = (lateral_gap <= half_width) & tracks.valid[near].T[None]
     if red_polygons:
-        vertices = [shapely.get_coordinates(p.exterior) for p in red_polygons]
-        entry = np.array([path.project(v)[0].min() for v in vertices])
+        # Each light polygon's entry: the least station of its exterior's vertices (all
+        # polygons projected in one call).
+        rings = np.array([p.exterior for p in red_polygons], dtype=object)
+        vertices, polygon = shapely.get_coordinates(rings, return_index=True)
+        stations = path.project(vertices)[0]
+        entry = np.full(len(red_polygons), np.inf)
+        np.minimum.at(entry, polygon, stations)
         station = np.concatenate([station, np.broadcast_to(entry, (steps, len(entry)))], axis=1)
         speed = np.concatenate([speed, np.zeros((steps, len(entry)))], axis=1)
         on_path = np.concatenate(
@@ -337,9 +343,11 @@ def proposal_setup(
     # Objects already touching the ego at t = 0 are ignored (PDM's collided tracks).
     ego_box = ego_coords(start_state, config.vehicle)[:4]
     if forecast.pose.shape[0]:
-        object_boxes = forecast.corners[:, 0]
+        # Step 0 only: the forecast's corners at every step are computed once, when scored.
+        object_boxes = box_corners(forecast.pose[:, 0], forecast.size[:, 0], forecast.size[:, 1])
         touching = quads_intersect(np.broadcast_to(ego_box, object_boxes.shape), object_boxes)
-        forecast = subset_tracks(forecast, ~touching)
+        if touching.any():
+            forecast = subset_tracks(forecast, ~touching)
     # Red lights the ego is already inside are ignored too.
     ego_polygon = shapely.Polygon(ego_box)
     keep_light = np.array(
@@ -414,19 +422,28 @@ def select_proposal(
     context: MapContext,
     config: ScoringConfig,
     timings: dict[str, float] | None = None,
+    geometry: RowGeometry | None = None,
 ) -> PdmClosedResult:
     """Score the simulated proposals (15, S, 11) (EPDMS without EC) and pick the best.
 
     ``states`` are the proposals' first ``selection_steps(config)`` poses simulated;
     ``history`` (H, 11) enters HC only with ``config.pdm_selection_with_history_5s``
     (NAVSIM's PDM-Closed scores without history: HC 1). Ties go to the lowest index, as
-    NAVSIM's argmax. ``timings`` (optional) accumulates seconds per metric under
-    "reference_<metric>".
+    NAVSIM's argmax. ``geometry``: ``row_geometry`` of ``states`` when already computed.
+    ``timings`` (optional) accumulates seconds per metric under "reference_<metric>".
     """
     if not config.pdm_selection_with_history_5s:
         history = None
     rows = evaluate_rows(
-        states, context, proposals.forecast, proposals.red, history, config, timings, "reference_"
+        states,
+        context,
+        proposals.forecast,
+        proposals.red,
+        history,
+        config,
+        timings,
+        "reference_",
+        geometry=geometry,
     )
     ep = ego_progress(rows.progress, rows.multiplier, config)
     weights = (
