@@ -3,7 +3,7 @@
     python -m eval.demo                 # the `demo` size: <= 20 minutes on 2 CPU cores
     python -m eval.demo --size full     # every Table 5 configuration, 3 seeds (LTF family ~2.6 h)
     python -m eval.demo --size paper    # the same at the paper's planner scale (GPU)
-    python -m eval.demo --workers 2     # bank, splits, metric caches on 2 local Ray workers
+    python -m eval.demo --workers 2     # bank, splits, metric caches, scoring on 2 Ray workers
 
 Stages, each cached so a rerun resumes where the last one stopped:
   1. the Berlin memory bank (street views every 5 m, frozen random-feature encoder);
@@ -234,11 +234,14 @@ def evaluate_models(
     cache: pathlib.Path,
     *,
     quiet: bool,
+    workers: WorkerOptions = IN_PROCESS,
 ) -> list[Evaluation]:
     """Stage 4: every evaluation of `evaluation_plan` for every seed, plus the PDM-Closed
     and human-log rows on test and navhard. Each record (and, for nominal runs, the plans
     and per-token scores) is cached under `cache` with the keys of its split and model; a
-    rerun only computes what is missing or was made from another split or checkpoint."""
+    rerun only computes what is missing or was made from another split or checkpoint.
+    `workers`: the scoring (and a split's references without a metric cache) runs in
+    tiles on Ray workers, with the same rows (`runner.score_plans`); planning stays here."""
     from train.predict import load_planner  # JAX: ~11 s of import (as train.trainer above)
 
     split_keys = {name: split_key(path) for name, path in splits.items()}
@@ -248,7 +251,9 @@ def evaluate_models(
 
     def scored(name: str) -> runner.ScoredSplit:
         if name not in opened:
-            opened[name] = runner.ScoredSplit.open(splits[name], name=name, progress=not quiet)
+            opened[name] = runner.ScoredSplit.open(
+                splits[name], name=name, progress=not quiet, workers=workers
+            )
             say(f"split {name}: references from {opened[name].reference_source}")
         return opened[name]
 
@@ -288,6 +293,7 @@ def evaluate_models(
                     batch_size=config.eval_batch_size,
                     retriever=retriever,
                     progress=not quiet,
+                    workers=workers,
                 )
                 save(record, rows, plans.poses if condition == conditions.NOMINAL else None)
                 records.append(record)
@@ -503,7 +509,7 @@ def parser() -> argparse.ArgumentParser:
         help="training steps of every model instead of the size's (use another --runs)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    add_worker_flags(p)  # the bank, the splits (one task each) and their metric caches
+    add_worker_flags(p)  # the bank, the splits (one task each), metric caches and scoring
     return p
 
 
@@ -556,7 +562,7 @@ def main(argv: list[str] | None = None) -> int:
     workdirs = train_models(config, splits, bank, runs_dir, quiet=args.quiet)
     t = lap("training", t)
     records = evaluate_models(
-        config, splits, bank, workdirs, runs_dir / "evaluations", quiet=args.quiet
+        config, splits, bank, workdirs, runs_dir / "evaluations", quiet=args.quiet, workers=workers
     )
     records += headroom_records(
         config, splits, workdirs, runs_dir / "evaluations", quiet=args.quiet
