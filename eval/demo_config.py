@@ -209,7 +209,7 @@ SIZES = ("demo", "full", "paper")
 # The full size trains 3x the demo's steps. Measured on its generator-5 splits (README,
 # Results): at 1000 steps LTF lost to the blind planner by 8.7 points and the route
 # oracle was level with LTF; at 3000, LTF is level with the blind planner, the oracle
-# beats LTF by 11.9 and PriorEye by 7.1 (all on test, paired 95% intervals). The
+# beats LTF by 11.3 and PriorEye by 7.7 (all on test, 3 seeds, paired 95% intervals). The
 # planners that use their inputs were still learning at 1000; the blind one was not.
 FULL_STEPS = 3000
 
