@@ -33,7 +33,7 @@ import numpy as np
 
 from cluster import IN_PROCESS, WorkerOptions, add_worker_flags, options_from
 from eval import conditions, curves, headroom, plots, report, report_files, runner
-from eval.cache import REFERENCE, EvaluationCache
+from eval.cache import REFERENCE, EvaluationCache, entry_key
 from eval.demo_config import (
     BASELINE,
     BLIND,
@@ -326,16 +326,15 @@ def headroom_records(
     evaluations with the same keys."""
     store = EvaluationCache(cache)
     split_dir = splits[HEADROOM_SPLIT]
-    prefix = split_key(split_dir)
     chosen = headroom.VARIANTS[1:]
+    names = [headroom.condition_name(v) for v in chosen]
     records: list[Evaluation] = []
     opened = lines = None
     for model in HEADROOM_MODELS:
         if model not in config.models:
             continue
         for seed in config.seeds:
-            key = f"{prefix}/{train_workdir.run_key(workdirs[(model.label, seed)])}"
-            names = [headroom.condition_name(v) for v in chosen]
+            key = entry_key(split_dir, workdirs[(model.label, seed)])
             found = [store.get(model.label, seed, HEADROOM_SPLIT, n, key) for n in names]
             if all(r is not None for r in found):
                 records += found
