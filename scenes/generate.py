@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cluster import IN_PROCESS, WorkerOptions, map_tasks
-from folders import MANIFEST, remember_sha256, sha256_file, writer_lock
+from folders import MANIFEST, write_manifest, writer_lock
 from memory_bank.numbers import check_number
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES
 from roads.networks import BERLIN, network_bytes, resolve_network
@@ -599,16 +599,8 @@ def _generate_locked(path, name, config, out, progress, overwrite, chunk_size) -
     return out
 
 
-def _hash_written(path: pathlib.Path) -> str:
-    """sha256 of a file just written, remembered so that its first open is not a re-hash."""
-    digest = sha256_file(path)
-    remember_sha256(path, digest)
-    return digest
-
-
 def _assemble(out, chunks, count, config, network_path, network_name, roadmap, log, token_config):
     first = _iter_chunk(chunks[0])
-    files = {}
     memmaps = {
         name: np.lib.format.open_memmap(
             out / f"{name}.npy",
@@ -640,19 +632,6 @@ def _assemble(out, chunks, count, config, network_path, network_name, roadmap, l
             out / f"{name}.npy", np.concatenate(ragged[name]).astype(np.int64), allow_pickle=False
         )
     (out / NETWORK_FILE).write_bytes(network_bytes(network_path))
-    for name in ARRAY_FILES:
-        file = out / f"{name}.npy"
-        array = np.load(file, mmap_mode="r", allow_pickle=False)
-        files[f"{name}.npy"] = {
-            "sha256": _hash_written(file),
-            "shape": list(array.shape),
-            "dtype": str(array.dtype),
-            "bytes": file.stat().st_size,
-        }
-    files[NETWORK_FILE] = {
-        "sha256": _hash_written(out / NETWORK_FILE),
-        "bytes": (out / NETWORK_FILE).stat().st_size,
-    }
     stage = np.load(out / "stage.npy", allow_pickle=False)
     is_prev = np.load(out / "is_prev.npy", allow_pickle=False)
     command = np.load(out / "command.npy", allow_pickle=False)
@@ -695,11 +674,9 @@ def _assemble(out, chunks, count, config, network_path, network_name, roadmap, l
         "traffic_run": log.traffic_summary(),
         # How the tokens were drawn, and the stopped share of all candidates.
         "sampling": sampling_summary(log, config),
-        "files": files,
     }
-    temporary = out / (MANIFEST + ".tmp")
-    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(temporary, out / MANIFEST)
+    # Written last: a folder with a manifest is a complete split.
+    write_manifest(out, manifest, [*(f"{name}.npy" for name in ARRAY_FILES), NETWORK_FILE])
 
 
 __all__ = [

@@ -45,14 +45,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib
-import json
 import os
 import pathlib
 from collections.abc import Iterator
 
 import numpy as np
 
-from folders import MANIFEST, check_verify, checked_files, manifest_sha256
+from folders import MANIFEST, manifest_sha256, read_array_folder
 from roads.navsim import COMMAND_NAMES
 from roads.roadmap import RoadMap
 from scenes.tokens import AGENT_BOX_FIELDS, EGO_STATE_FIELDS, Token
@@ -60,6 +59,12 @@ from scenes.tokens import AGENT_BOX_FIELDS, EGO_STATE_FIELDS, Token
 FORMAT = "prioreye-scenes-split"
 FORMAT_VERSION = 1
 NETWORK_FILE = "network.net.xml"
+# What every error opening a split ends with: generation resumes an unfinished split and
+# makes a damaged or outdated one again.
+REMEDY = (
+    "rerun the command that made the split (`python -m scenes generate` with the same "
+    "arguments resumes or regenerates it)"
+)
 # Per-token arrays: name -> dtype (shapes follow from the configs).
 TOKEN_ARRAYS = {
     "observation": np.uint8,
@@ -215,7 +220,7 @@ class Split:
         if roadmap.graph.fingerprint != expected:
             raise ValueError(
                 f"{self.directory / NETWORK_FILE} does not match the manifest's lane graph "
-                "(fingerprint differs); regenerate the split"
+                f"(fingerprint differs); {REMEDY}"
             )
         return roadmap
 
@@ -239,33 +244,15 @@ def open_split(directory: str | os.PathLike, *, verify: str = "full") -> Split:
     ValueError naming the file for a missing manifest (incomplete generation), an unknown
     format version, or a missing / truncated / altered file.
     """
-    check_verify(verify)
     directory = pathlib.Path(directory)
-    manifest_path = directory / MANIFEST
-    if not manifest_path.is_file():
-        raise ValueError(
-            f"{directory} has no {MANIFEST}: not a split, or its generation did not finish "
-            "(rerun `python -m scenes generate` with the same arguments to resume)"
-        )
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except (ValueError, UnicodeDecodeError) as error:
-        raise ValueError(
-            f"{manifest_path} is not valid JSON ({error}); regenerate the split"
-        ) from None
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"{manifest_path}: format {manifest.get('format')!r} version "
-            f"{manifest.get('format_version')!r}; this code reads {FORMAT!r} v{FORMAT_VERSION}"
-        )
-    paths = checked_files(
-        directory, manifest, verify=verify, what="split file", remedy="regenerate the split"
+    manifest, arrays = read_array_folder(
+        directory,
+        kind=FORMAT,
+        version=FORMAT_VERSION,
+        verify=verify,
+        what="split",
+        remedy=REMEDY,
     )
-    arrays = {
-        file[: -len(".npy")]: np.load(path, mmap_mode="r", allow_pickle=False)
-        for file, path in paths.items()
-        if file.endswith(".npy")
-    }
     return Split(directory=directory, manifest=manifest, arrays=arrays)
 
 
