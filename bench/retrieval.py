@@ -82,17 +82,25 @@ def sample_poses(graph: LaneGraph, count: int, seed: int) -> tuple[np.ndarray, n
 
 
 def single_latency(
-    retriever: Retriever, poses, commands, repeats: int
+    retriever: Retriever, poses, commands, repeats: int, *, batch_of_one: bool = False
 ) -> tuple[float, float, float, float]:
     """(median, p99) ms of ``retrieve`` over ``repeats`` poses after a warm-up, wall clock and
-    this thread's CPU time (the latter leaves out time the scheduler gave to others)."""
+    this thread's CPU time (the latter leaves out time the scheduler gave to others).
+    ``batch_of_one``: ``retrieve_batch`` on one pose instead (what a Retriever with only its
+    batch path would cost a single query)."""
+
+    def query(i: int) -> None:
+        if batch_of_one:
+            retriever.retrieve_batch(poses[i : i + 1], commands[i : i + 1])
+        else:
+            retriever.retrieve(*poses[i], int(commands[i]))
+
     for i in range(min(200, len(poses))):
-        retriever.retrieve(*poses[i], int(commands[i]))
+        query(i)
     wall, cpu = [], []
     for i in range(repeats):
-        pose, command = poses[i % len(poses)], int(commands[i % len(poses)])
         start, start_cpu = time.perf_counter(), time.thread_time()
-        retriever.retrieve(*pose, command)
+        query(i % len(poses))
         cpu.append(time.thread_time() - start_cpu)
         wall.append(time.perf_counter() - start)
     return (
@@ -275,6 +283,7 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
             retriever, init_s = timed(Retriever, graph, opened[dtype], strategy=strategy)
             count = repeats if strategy == "intention" else repeats // 4
             median, p99, cpu_median, cpu_p99 = single_latency(retriever, poses, commands, count)
+            one = single_latency(retriever, poses, commands, count // 4, batch_of_one=True)[2]
             tries = 5 if strategy == "intention" else 2
             rate = batch_rate(retriever, poses, commands, args.batch, tries)
             fresh = batch_rate(retriever, poses, commands, args.batch, tries, reuse=False)
@@ -291,6 +300,7 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
                     f"{p99:.3f}",
                     f"{cpu_median:.3f}",
                     f"{cpu_p99:.3f}",
+                    f"{one:.3f}",
                     f"{median * 1e3 / calibration:.0f}",
                     f"{rate:,.0f}",
                     f"{fresh:,.0f}",
@@ -312,6 +322,7 @@ def run(args, repeats: int, work: pathlib.Path) -> int:
             "p99 ms",
             "cpu median ms",
             "cpu p99 ms",
+            "batch of 1 cpu ms",
             "median / numpy call",
             "batched q/s",
             "q/s fresh out",

@@ -13,6 +13,13 @@ Queries read precomputed tables, never walk Python objects of the map:
 ``Retriever.retrieve`` is a scalar path for one pose (few numpy calls), ``retrieve_batch``
 array code over many poses; both do the same arithmetic on the same tables, and the tests
 hold them equal element for element and equal to a slow reference of RETRIEVAL.md.
+
+Why two paths: the array code pays about a hundred numpy calls whatever the batch, so one
+pose sent as a batch of one costs 3.3-3.4x the scalar path (Berlin, CPU time: 0.27 against
+0.082 ms idle, 0.37 against 0.11 ms at load 2.7; `bench/retrieval.py`, column "batch of 1"),
+above BENCHMARKS.md's 0.1 ms single-query target; and the scalar path alone gives about
+12k queries/s, under the 20k batched target. The proximity strategy's node search has one
+path (a single pose is a batch of one: 0.14 ms).
 """
 
 from __future__ import annotations
