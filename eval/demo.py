@@ -339,7 +339,7 @@ def headroom_records(
             if all(r is not None for r in found):
                 records += found
                 continue
-            saved = store.plans_and_scores(model.label, seed, HEADROOM_SPLIT)
+            saved = store.plans_and_scores(model.label, seed, HEADROOM_SPLIT, key)
             if saved is None:
                 continue
             if opened is None:
@@ -445,6 +445,7 @@ def make_tables(config: DemoConfig, records: Sequence[Evaluation]) -> list[repor
 def scene_figures(
     config: DemoConfig,
     splits: dict[str, pathlib.Path],
+    workdirs: dict[tuple[str, int], pathlib.Path],
     cache: pathlib.Path,
     out: pathlib.Path,
     count: int = 2,
@@ -453,8 +454,12 @@ def scene_figures(
     seed), with the baseline's, PriorEye's and the human plans."""
     seed, name = config.seeds[0], "navhard"
     store = EvaluationCache(cache)
-    ours = store.plans_and_scores(PRIOREYE.label, seed, name)
-    base = store.plans_and_scores(BASELINE.label, seed, name)
+    ours, base = (
+        store.plans_and_scores(
+            model.label, seed, name, entry_key(splits[name], workdirs[(model.label, seed)])
+        )
+        for model in (PRIOREYE, BASELINE)
+    )
     if ours is None or base is None:
         return []
     (our_plans, scores), (base_plans, _) = ours, base
@@ -571,7 +576,7 @@ def main(argv: list[str] | None = None) -> int:
     tables.append(distance_table(config, splits, records))
     out = runs_dir / "report"
     path = report_files.write_report(out, tables, records)
-    figures = scene_figures(config, splits, runs_dir / "evaluations", out)
+    figures = scene_figures(config, splits, workdirs, runs_dir / "evaluations", out)
     curves.write_curves(
         {f"{label} s{seed}": w for (label, seed), w in workdirs.items()}, out / "curves"
     )

@@ -657,7 +657,7 @@ def evaluate_all(
 
     def reuse(label: str, seed: int, split: ScoredSplit, condition: str, key: str) -> bool:
         record = cache.get(label, seed, split.name, condition, key) if cache else None
-        stored = cache.plans_and_scores(label, seed, split.name) if record else None
+        stored = cache.plans_and_scores(label, seed, split.name, key) if record else None
         if record is None or (condition == NOMINAL.name and stored is None):
             return False
         results.evaluations.append(record)
