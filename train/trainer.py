@@ -13,7 +13,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
-from folders import manifest_sha256, writer_lock
+from folders import MANIFEST, manifest_sha256, writer_lock
 from scenes.camera import CameraConfig
 from scenes.split import open_split
 from train import checkpoint, distributed, parallel, retrofit
@@ -100,7 +100,7 @@ def _vocabulary_and_targets(
         "seed": settings.seed,
         "iterations": settings.iterations,
     }
-    if (folder / "manifest.json").is_file():
+    if (folder / MANIFEST).is_file():
         vocabulary, manifest = vocab_lib.load_vocabulary(folder, verify=verify)
         if manifest.get("source") != source:
             raise ValueError(
