@@ -119,6 +119,7 @@ def build_splits(
                 window_s=plan.window_s,
                 insert_rate_per_s=plan.insert_rate_per_s,
                 stage2_per_group=plan.stage2_per_group,
+                observation=config.observation,
             ),
             generated[plan.name],
         )
@@ -512,6 +513,17 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         help="training steps of every model instead of the size's (use another --runs)",
     )
+    p.add_argument(
+        "--range",
+        type=float,
+        default=None,
+        help="the onboard raster's range in metres instead of 32 (new splits: use another --data)",
+    )
+    p.add_argument(
+        "--vehicle-speed",
+        action="store_true",
+        help="draw each vehicle in a colour that says its speed (new splits: use another --data)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_worker_flags(p)  # the bank, the splits (one task each), metric caches and scoring
     return p
@@ -533,6 +545,13 @@ def main(argv: list[str] | None = None) -> int:
             models=None if args.models is None else [m for m in args.models.split(",") if m],
             seeds=None if args.seeds is None else _integers("--seeds", args.seeds),
             steps=args.steps,
+            observation=None
+            if args.range is None and not args.vehicle_speed
+            else dataclasses.replace(
+                config.observation,
+                range_m=config.observation.range_m if args.range is None else args.range,
+                vehicle_speed=args.vehicle_speed,
+            ),
         )
         workers = options_from(args)
     except ValueError as error:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 
+from scenes.observation import ObservationConfig
 from train import configs
 
 
@@ -106,6 +107,7 @@ class DemoConfig:
     train_steps: override of `optim.total_steps` (None: the config's own).
     models: configurations to train, each with every seed in `seeds`.
     eval_batch_size: fixed planner batch in evaluation (one compile per split).
+    observation: the onboard raster of every split (`scenes.observation`).
     """
 
     size: str
@@ -117,6 +119,7 @@ class DemoConfig:
     seeds: tuple[int, ...]
     train_steps: int | None = None
     eval_batch_size: int = 32
+    observation: ObservationConfig = dataclasses.field(default_factory=ObservationConfig)
 
     def select(
         self,
@@ -124,10 +127,12 @@ class DemoConfig:
         models: Sequence[str] | None = None,
         seeds: Sequence[int] | None = None,
         steps: int | None = None,
+        observation: ObservationConfig | None = None,
     ) -> DemoConfig:
         """This size with fewer models (config names, e.g. `("blind", "oracle")`; the
-        tables' references `baseline` and `prioreye` are always kept), other seeds, or
-        another step count. Raises ValueError naming what is not allowed."""
+        tables' references `baseline` and `prioreye` are always kept), other seeds,
+        another step count or another onboard raster. Raises ValueError naming what is not
+        allowed."""
         out = self
         if models is not None:
             known = {m.config: m for m in self.models}
@@ -149,6 +154,8 @@ class DemoConfig:
             if steps < 1:
                 raise ValueError(f"steps must be a positive integer, got {steps}")
             out = dataclasses.replace(out, train_steps=steps)
+        if observation is not None:
+            out = dataclasses.replace(out, observation=observation)
         return out
 
     def split(self, name: str) -> SplitPlan:

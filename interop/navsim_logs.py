@@ -857,6 +857,7 @@ def _write_split(
                 token.light_states[now],
                 observation,
                 grid,
+                token.agent_velocity[now][valid],
             )
         )
         values = {

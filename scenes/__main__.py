@@ -55,7 +55,9 @@ def _generate(args: argparse.Namespace) -> int:
             ego_sampling=args.ego_sampling,
             stage2_per_group=args.stage2_per_group,
             max_agents=args.max_agents,
-            observation=ObservationConfig(size=args.size, range_m=args.range),
+            observation=ObservationConfig(
+                size=args.size, range_m=args.range, vehicle_speed=args.vehicle_speed
+            ),
         )
         for name, seed, size, window in zip(args.split, seeds, tokens, windows, strict=True)
     ]
@@ -207,6 +209,12 @@ def parser() -> argparse.ArgumentParser:
         type=number_arg(float, low=0, low_open=True),
         default=32.0,
         help="sensor range in metres (32)",
+    )
+    g.add_argument(
+        "--vehicle-speed",
+        action="store_true",
+        help="draw each vehicle in a colour that says its speed (as a tracker would give "
+        "it); default: one colour, no motion in the frame",
     )
     g.add_argument(
         "--out", required=True, nargs="+", help="output directory of each split, in --split order"

@@ -148,6 +148,7 @@ class SplitConfig:
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)
         out["window_s"] = list(self.window_s)
+        out["observation"] = self.observation.to_json()
         return out
 
     def digest(self) -> str:
@@ -589,6 +590,7 @@ def _generate_locked(path, name, config, out, progress, overwrite, chunk_size) -
                 token.light_states[agent_now],
                 config.observation,
                 grid,
+                token.agent_velocity[agent_now][valid],
             )
             rows.append(_token_row(token, spec, observation))
             bar.update(1)

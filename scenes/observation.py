@@ -31,6 +31,9 @@ SURFACE_COLOURS = np.array(
     dtype=np.uint8,
 )
 VEHICLE_COLOUR = np.array([40, 90, 230], dtype=np.uint8)
+# With `ObservationConfig.vehicle_speed`, a vehicle's red channel rises from
+# VEHICLE_COLOUR's (at rest) to 255 at this speed and above (m/s).
+FULL_SPEED_COLOUR_MPS = 20.0
 UNSEEN_COLOUR = np.array([0, 0, 0], dtype=np.uint8)
 LIGHT_COLOURS = {
     ord("r"): (230, 30, 30),
@@ -50,12 +53,17 @@ class ObservationConfig:
     size: H = W pixels; range_m: sensor range (m) and the forward extent of the image; the
     image spans range_m ahead of the sensor and range_m / 2 to each side, so a pixel is
     range_m / size metres. The priors reach 100 m, three times past this default.
+    vehicle_speed: draw each vehicle in a colour that says its speed (red channel from
+    VEHICLE_COLOUR's at rest to 255 at FULL_SPEED_COLOUR_MPS), as a tracker or a radar
+    would give it; off (the default), every vehicle has one colour and a single frame
+    carries no motion.
     """
 
     size: int = 64
     range_m: float = 32.0
     sensor_offset_m: float = 1.5
     world_resolution_m: float = 0.25
+    vehicle_speed: bool = False
 
     def __post_init__(self) -> None:
         check_number("observation size", self.size, low=8, integer=True)
@@ -64,6 +72,18 @@ class ObservationConfig:
         check_number(
             "observation world_resolution_m", self.world_resolution_m, low=0, low_open=True
         )
+        if not isinstance(self.vehicle_speed, bool):
+            raise ValueError(
+                f"observation vehicle_speed must be a bool, got {self.vehicle_speed!r}"
+            )
+
+    def to_json(self) -> dict:
+        """The config as JSON; `vehicle_speed` only when on, so configs written before it
+        existed keep their digests."""
+        out = dataclasses.asdict(self)
+        if not self.vehicle_speed:
+            del out["vehicle_speed"]
+        return out
 
     @property
     def pixel_m(self) -> float:
@@ -171,13 +191,23 @@ def render_observation(
     light_states: np.ndarray | None,
     config: ObservationConfig,
     grid: np.ndarray | None = None,
+    agent_velocity: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render one onboard raster.
 
     pose: [3] ego rear-axle x, y (m), yaw (rad), map frame. agent_boxes: [A, 5] map-frame
     boxes present now (centre x, y, yaw, length, width). light_states: uint8 [K] link states
-    (`RoadMap.light_links` order) or None for no lights. Returns uint8 [H, W, 3].
+    (`RoadMap.light_links` order) or None for no lights. agent_velocity: [A, 2] map-frame
+    velocities (m/s) of the boxes, needed when `config.vehicle_speed`. Returns uint8
+    [H, W, 3].
     """
+    if config.vehicle_speed:
+        if agent_velocity is None or len(agent_velocity) != len(agent_boxes):
+            raise ValueError(
+                "an observation with vehicle_speed needs agent_velocity [A, 2] beside the "
+                f"{len(agent_boxes)} agent boxes"
+            )
+        speed = np.hypot(*np.asarray(agent_velocity, np.float64).T[:2])
     grid = pixel_grid(config) if grid is None else grid
     shape = grid.shape[:2]
     local, world_xy, classes = ground_under(world, pose, grid)
@@ -199,16 +229,25 @@ def render_observation(
         local_boxes = boxes_to_frame(agent_boxes, pose)
         # Boxes wholly out of sensor range can neither be seen nor hide anything seen.
         reach = config.range_m + 0.5 * np.hypot(local_boxes[:, 3], local_boxes[:, 4])
-        local_boxes = local_boxes[np.linalg.norm(local_boxes[:, :2] - sensor, axis=1) <= reach]
+        near = np.linalg.norm(local_boxes[:, :2] - sensor, axis=1) <= reach
+        local_boxes = local_boxes[near]
         hit, inside = first_hits(sensor, local, local_boxes)
         rgb[hit >= 0] = UNSEEN_COLOUR
-        rgb[inside] = VEHICLE_COLOUR
+        if config.vehicle_speed:
+            colours = np.repeat(VEHICLE_COLOUR[None], len(local_boxes), axis=0)
+            fraction = np.minimum(speed[near] / FULL_SPEED_COLOUR_MPS, 1.0)
+            red = VEHICLE_COLOUR[0] + np.round((255 - VEHICLE_COLOUR[0]) * fraction)
+            colours[:, 0] = red.astype(np.uint8)
+            rgb[inside] = colours[hit[inside]]
+        else:
+            rgb[inside] = VEHICLE_COLOUR
     distance = np.linalg.norm(local - sensor, axis=1)
     rgb[distance > config.range_m] = UNSEEN_COLOUR
     return rgb.reshape(*shape, 3)
 
 
 __all__ = [
+    "FULL_SPEED_COLOUR_MPS",
     "LIGHT_COLOURS",
     "ObservationConfig",
     "SURFACE_COLOURS",

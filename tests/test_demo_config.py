@@ -7,6 +7,7 @@ import pytest
 from eval import conditions, demo, headroom, report
 from eval.demo_config import ABLATION_ROWS, SIZES, get_config
 from eval.report import Evaluation, StageSummary
+from scenes.observation import ObservationConfig
 from train import configs
 from train.configs import config_path
 
@@ -59,6 +60,11 @@ def test_select_keeps_the_references_and_refuses_what_the_size_lacks():
     with pytest.raises(ValueError, match="positive"):
         full.select(steps=0)
     assert demo.main(["--seeds", "x"]) == 2 and demo.main(["--models", "nope"]) == 2
+    # Another raster reaches every split's generation config.
+    speed = ObservationConfig(vehicle_speed=True)
+    assert full.select(observation=speed).observation == speed
+    assert full.observation == ObservationConfig()
+    assert demo.main(["--range", "-1"]) == 2 and demo.main(["--range", "nan"]) == 2
     # Without ablations there is no Table 5 (rather than an empty one).
     records = [
         _record(label, split, condition.name, seed, 0.5)

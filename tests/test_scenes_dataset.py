@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -17,7 +18,7 @@ from roads import netgenerate
 from roads.roadmap import RoadMap
 from scenes.__main__ import main
 from scenes.generate import GENERATOR_VERSION, SplitConfig, generate_split, generate_splits
-from scenes.observation import pixel_grid, render_observation
+from scenes.observation import VEHICLE_COLOUR, pixel_grid, render_observation
 from scenes.split import open_split
 from scenes.tokens import TokenConfig, box_on_road, make_token, perturbed_pose
 from scenes.traffic import simulate
@@ -625,3 +626,43 @@ def test_several_splits_are_checked_before_the_first_simulation(network, tmp_pat
         generate_splits(network, [(a, tmp_path / "ok"), (b, user)], progress=False)
     assert not (tmp_path / "a").exists() and not (tmp_path / "same").exists()
     assert not (tmp_path / "ok").exists()
+
+
+def test_vehicle_speed_splits_draw_each_token_with_its_agents_speeds(one_stage, network, tmp_path):
+    """The option changes only the observation (and the config), rendered from each token's
+    own agent boxes and velocities; the default config's JSON has no such key, so splits
+    made before the option keep their digests."""
+    assert "vehicle_speed" not in ONE_STAGE.to_json()["observation"]
+    config = dataclasses.replace(
+        ONE_STAGE,
+        observation=dataclasses.replace(ONE_STAGE.observation, vehicle_speed=True),
+    )
+    assert config.digest() != ONE_STAGE.digest()
+    fast = open_split(generate_split(network, config, tmp_path / "speed", progress=False))
+    plain = open_split(one_stage)
+    for name in ("ego_pose", "agent_boxes", "agent_velocity", "future"):
+        np.testing.assert_array_equal(fast.arrays[name], plain.arrays[name])
+    assert fast.manifest["config"]["observation"]["vehicle_speed"] is True
+    world, grid, now = world_raster(RoadMap.from_sumo(network)), pixel_grid(config.observation), 3
+    vehicle = np.asarray(VEHICLE_COLOUR)
+    redder = 0
+    for i in range(len(fast)):
+        token = fast.token(i)
+        valid = token.agent_valid[now]
+        image = render_observation(
+            world,
+            token.ego_pose,
+            token.agent_boxes[now][valid],
+            token.light_states[now],
+            config.observation,
+            grid,
+            token.agent_velocity[now][valid],
+        )
+        np.testing.assert_array_equal(fast.arrays["observation"][i], image)
+        # Where the plain raster has a vehicle, this one has the same green and blue.
+        was = (plain.arrays["observation"][i] == vehicle).all(axis=-1)
+        np.testing.assert_array_equal(
+            image[was][:, 1:], np.broadcast_to(vehicle[1:], (was.sum(), 2))
+        )
+        redder += int((image[was][:, 0] > vehicle[0]).any())
+    assert redder > 5  # moving vehicles in view on several tokens

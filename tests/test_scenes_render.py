@@ -236,3 +236,30 @@ def test_memory_bank_cli_with_scenes_plugins(tmp_path, capsys):
     assert status == 0, capsys.readouterr().err
     bank = MemoryBank.load(tmp_path / "bank")
     assert bank.dim == 768 and bank.num_nodes > 20
+
+
+def test_vehicle_speed_colours_each_vehicle_by_its_speed(world):
+    plain, speed = ObservationConfig(), ObservationConfig(vehicle_speed=True)
+    ego = np.array([40.0, LANE_Y, 0.0])
+    near, far = _box(52.0), _box(52.0, LANE_Y + 8.0)  # side by side: both in plain view
+    boxes = np.concatenate([near, far])
+    velocity = np.array([[10.0, 0.0], [0.0, 30.0]])  # 10 m/s, and past full speed
+    drawn = render_observation(world, ego, boxes, None, speed, agent_velocity=velocity)
+    one_colour = render_observation(world, ego, boxes, None, plain)
+    near_px, far_px = _footprint(plain, ego, near), _footprint(plain, ego, far)
+    assert near_px.sum() > 10 and far_px.sum() > 10
+    # Red channel: 40 at rest, + 215 x speed / 20 m/s (rounded), 255 from 20 m/s up.
+    assert _is(drawn[near_px], (148, 90, 230)).all()  # 40 + round(107.5) = 148
+    assert _is(drawn[far_px], (255, 90, 230)).all()
+    assert _is(one_colour[near_px | far_px], VEHICLE_COLOUR).all()
+    # Everything but the vehicles' pixels is the plain raster's.
+    vehicles = _is(one_colour, VEHICLE_COLOUR)
+    np.testing.assert_array_equal(drawn[~vehicles], one_colour[~vehicles])
+    at_rest = render_observation(world, ego, boxes, None, speed, agent_velocity=velocity * 0)
+    np.testing.assert_array_equal(at_rest, one_colour)
+    with pytest.raises(ValueError, match="needs agent_velocity"):
+        render_observation(world, ego, boxes, None, speed)
+    with pytest.raises(ValueError, match="vehicle_speed must be a bool"):
+        ObservationConfig(vehicle_speed=1)
+    # The default config's JSON (and so every split digest made before) has no such key.
+    assert "vehicle_speed" not in plain.to_json() and speed.to_json()["vehicle_speed"] is True
