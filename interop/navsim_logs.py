@@ -61,7 +61,7 @@ from interop.nuplan_map import (
 from roads.geometry import from_frame, quaternion_yaw, to_frame, wrap_angle, yaw_quaternion
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES, HISTORY_FRAMES
 from roads.roadmap import RoadMap
-from scenes.observation import ObservationConfig, pixel_grid, render_observation
+from scenes.observation import ObservationConfig, pixel_grid, render_token
 from scenes.split import (
     FORMAT,
     FORMAT_VERSION,
@@ -848,18 +848,7 @@ def _write_split(
     ragged: dict[str, list] = {"route_lanes": [], "route_roadblocks": []}
     for token, prev, group in tqdm(rows, desc=f"import {name}", unit="token", disable=not progress):
         now = int(np.flatnonzero(np.abs(token.agent_times) < 1e-9)[0])
-        valid = token.agent_valid[now]
-        arrays["observation"].append(
-            render_observation(
-                world,
-                token.ego_pose,
-                token.agent_boxes[now][valid],
-                token.light_states[now],
-                observation,
-                grid,
-                token.agent_velocity[now][valid],
-            )
-        )
+        arrays["observation"].append(render_token(world, token, now, observation, grid))
         values = {
             "ego_pose": token.ego_pose,
             "ego_status": token.ego_status,

@@ -24,7 +24,7 @@ from memory_bank.numbers import check_number
 from roads.navsim import FRAME_INTERVAL_S, FUTURE_POSES
 from roads.networks import BERLIN, network_bytes, resolve_network
 from roads.roadmap import RoadMap
-from scenes.observation import ObservationConfig, pixel_grid, render_observation
+from scenes.observation import ObservationConfig, pixel_grid, render_token
 from scenes.split import (
     ARRAY_FILES,
     FORMAT,
@@ -582,16 +582,7 @@ def _generate_locked(path, name, config, out, progress, overwrite, chunk_size) -
                 perturbation=spec.perturbation,
                 index=start + i,
             )
-            valid = token.agent_valid[agent_now]
-            observation = render_observation(
-                world,
-                token.ego_pose,
-                token.agent_boxes[agent_now][valid],
-                token.light_states[agent_now],
-                config.observation,
-                grid,
-                token.agent_velocity[agent_now][valid],
-            )
+            observation = render_token(world, token, agent_now, config.observation, grid)
             rows.append(_token_row(token, spec, observation))
             bar.update(1)
         _write_chunk(chunk_path, rows)

@@ -17,6 +17,7 @@ import shapely
 
 from memory_bank.numbers import check_number
 from roads.geometry import boxes_to_frame, from_frame
+from scenes.tokens import Token
 from scenes.world import CROSSWALK, MARKING, OFFROAD, WorldRaster
 
 # Colours (RGB, uint8) of surface classes, indexed by class id.
@@ -246,6 +247,27 @@ def render_observation(
     return rgb.reshape(*shape, 3)
 
 
+def render_token(
+    world: WorldRaster,
+    token: Token,
+    now: int,
+    config: ObservationConfig,
+    grid: np.ndarray | None = None,
+) -> np.ndarray:
+    """The onboard raster of a token: its ego pose, and the agents (boxes, velocities) and
+    light states of its agent frame `now` (the frame at t = 0). uint8 [H, W, 3]."""
+    valid = token.agent_valid[now]
+    return render_observation(
+        world,
+        token.ego_pose,
+        token.agent_boxes[now][valid],
+        token.light_states[now],
+        config,
+        grid,
+        token.agent_velocity[now][valid],
+    )
+
+
 __all__ = [
     "FULL_SPEED_COLOUR_MPS",
     "LIGHT_COLOURS",
@@ -259,4 +281,5 @@ __all__ = [
     "paint_lights",
     "pixel_grid",
     "render_observation",
+    "render_token",
 ]
