@@ -71,6 +71,7 @@ from scenes.split import (
     array_fields,
     command_counts,
     open_split,
+    token_row,
 )
 from scenes.tokens import Token
 from scenes.world import world_raster
@@ -848,30 +849,18 @@ def _write_split(
     ragged: dict[str, list] = {"route_lanes": [], "route_roadblocks": []}
     for token, prev, group in tqdm(rows, desc=f"import {name}", unit="token", disable=not progress):
         now = int(np.flatnonzero(np.abs(token.agent_times) < 1e-9)[0])
-        arrays["observation"].append(render_token(world, token, now, observation, grid))
-        values = {
-            "ego_pose": token.ego_pose,
-            "ego_status": token.ego_status,
-            "command": token.command,
-            "future": token.future,
-            "prev_index": prev,
-            "stage": token.stage,
-            "group": group,
-            "is_prev": token.is_prev,
-            "perturbation": token.perturbation,
-            "time_s": token.time_s,
-            "ego_id": token.ego_id,
-            "ego_states": token.ego_states,
-            "agent_ids": token.agent_ids,
-            "agent_boxes": token.agent_boxes,
-            "agent_velocity": token.agent_velocity,
-            "agent_valid": token.agent_valid,
-            "light_state": token.light_states,
-        }
-        for key, value in values.items():
-            arrays[key].append(value)
-        ragged["route_lanes"].append(token.route_lanes)
-        ragged["route_roadblocks"].append(token.route_roadblocks)
+        row = token_row(
+            token,
+            render_token(world, token, now, observation, grid),
+            prev=prev,
+            stage=token.stage,
+            group=group,
+            is_prev=token.is_prev,
+        )
+        for key in arrays:
+            arrays[key].append(row[key])
+        for key in ragged:
+            ragged[key].append(row[key])
     shapes = {tuple(np.shape(a)) for a in arrays["ego_states"]}
     if len(shapes) != 1:
         raise ValueError(

@@ -35,9 +35,9 @@ from scenes.split import (
     array_fields,
     command_counts,
     open_split,
+    token_row,
 )
 from scenes.tokens import (
-    Token,
     TokenConfig,
     box_on_road,
     driven_lanes,
@@ -314,31 +314,6 @@ def select_tokens(
     return specs
 
 
-def _token_row(token: Token, spec: _Spec, observation: np.ndarray) -> dict[str, np.ndarray]:
-    return {
-        "observation": observation,
-        "ego_pose": token.ego_pose,
-        "ego_status": token.ego_status,
-        "command": np.int8(token.command),
-        "future": token.future,
-        "prev_index": np.int64(spec.prev),
-        "stage": np.int8(spec.stage),
-        "group": np.int64(spec.group),
-        "is_prev": np.bool_(spec.is_prev),
-        "perturbation": token.perturbation,
-        "time_s": np.float64(token.time_s),
-        "ego_id": np.int64(token.ego_id),
-        "ego_states": token.ego_states,
-        "agent_ids": token.agent_ids,
-        "agent_boxes": token.agent_boxes,
-        "agent_velocity": token.agent_velocity,
-        "agent_valid": token.agent_valid,
-        "light_state": token.light_states,
-        "route_lanes": token.route_lanes,
-        "route_roadblocks": token.route_roadblocks,
-    }
-
-
 def _write_chunk(path: pathlib.Path, rows: list[dict[str, np.ndarray]]) -> None:
     arrays = {
         name: np.stack([row[name] for row in rows]).astype(TOKEN_ARRAYS[name])
@@ -583,7 +558,16 @@ def _generate_locked(path, name, config, out, progress, overwrite, chunk_size) -
                 index=start + i,
             )
             observation = render_token(world, token, agent_now, config.observation, grid)
-            rows.append(_token_row(token, spec, observation))
+            rows.append(
+                token_row(
+                    token,
+                    observation,
+                    prev=spec.prev,
+                    stage=spec.stage,
+                    group=spec.group,
+                    is_prev=spec.is_prev,
+                )
+            )
             bar.update(1)
         _write_chunk(chunk_path, rows)
     bar.close()

@@ -108,6 +108,37 @@ def array_fields() -> dict[str, list[str]]:
     }
 
 
+def token_row(
+    token: Token, observation: np.ndarray, *, prev: int, stage: int, group: int, is_prev: bool
+) -> dict[str, object]:
+    """One token's entry in each of the split's arrays (`TOKEN_ARRAYS` and `RAGGED_ARRAYS`
+    names), before the writer stacks them and casts them to their dtypes. prev: index of the
+    0.5 s predecessor in the split (-1 if none); stage, group, is_prev as in the manifest's
+    two-stage layout."""
+    return {
+        "observation": observation,
+        "ego_pose": token.ego_pose,
+        "ego_status": token.ego_status,
+        "command": token.command,
+        "future": token.future,
+        "prev_index": prev,
+        "stage": stage,
+        "group": group,
+        "is_prev": is_prev,
+        "perturbation": token.perturbation,
+        "time_s": token.time_s,
+        "ego_id": token.ego_id,
+        "ego_states": token.ego_states,
+        "agent_ids": token.agent_ids,
+        "agent_boxes": token.agent_boxes,
+        "agent_velocity": token.agent_velocity,
+        "agent_valid": token.agent_valid,
+        "light_state": token.light_states,
+        "route_lanes": token.route_lanes,
+        "route_roadblocks": token.route_roadblocks,
+    }
+
+
 def command_counts(command: np.ndarray) -> dict[str, int]:
     """Tokens per driving command (command: int [T], indices into COMMAND_NAMES)."""
     return {name: int(np.sum(command == i)) for i, name in enumerate(COMMAND_NAMES)}
@@ -269,4 +300,5 @@ __all__ = [
     "command_counts",
     "open_split",
     "split_key",
+    "token_row",
 ]
